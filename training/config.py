@@ -52,11 +52,18 @@ class LossSettings:
     skeleton: float = 0.01
     variance: float = 10.0
     variance_from_epoch: int = 0  # in stage 2; stage 1 never uses the variance loss
+    # The generator's adversarial term is 0 before this epoch (the discriminator trains from the start):
+    # against a still random completion the discriminator wins at once and its gradient outweighs the
+    # chamfer's (measured, docs/training.md).
+    gan_from_epoch: int = 0
     variance_uses_radii: bool = True  # variance of distance minus radius: 0 for a correct tapered branch
     # Points drawn at random (per step) from the dense output and the complete cloud for the chamfer
     # and repulsion terms; 0 = all. Chamfer on 16384 x 16384 is most of a CPU step.
     cd_points: int = 0
     repulsion_points: int = 0
+    # Points drawn from the dense output and the complete cloud for the discriminator (one count for
+    # both, so density tells nothing); 0 = the dense output's count.
+    gan_points: int = 0
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,9 @@ from training import losses
 from training.config import ConfigError, TrainingConfig, config_from_dict, load_config
 
 CHECKPOINT_FORMAT = 1
-LOG_COLUMNS = ("epoch", "stage", "lr", "train_total", "train_cd_dense", "val_cd_l1_x1000", "seconds")
+LOG_TERMS = ("cd_coarse", "cd_dense", "denoise", "repulsion", "skeleton", "gan", "variance", "discriminator")
+LOG_COLUMNS = ("epoch", "stage", "lr", "train_total", "train_cd_dense", "val_cd_l1_x1000", "seconds",
+               *(f"train_{term}" for term in LOG_TERMS if term != "cd_dense"))
 
 
 class CheckpointError(ValueError):
@@ -97,9 +99,10 @@ def generator_losses(outputs: dict, batch: dict, run: Run, epoch: int) -> dict[s
                 outputs["skeleton"], outputs["skeleton_radii"], complete)
         else:
             terms["skeleton"] = w.skeleton * losses.skeleton_cd_loss(outputs["skeleton"], batch["skeleton"])
-    if run.discriminator is not None:
+    if run.discriminator is not None and epoch >= w.gan_from_epoch:
         # Not detached: the adversarial gradient must reach the completion network (a published defect).
-        terms["gan"] = w.gan * losses.lsgan_generator_loss(run.discriminator(outputs["dense"]))
+        fake = random_subset(outputs["dense"], w.gan_points)
+        terms["gan"] = w.gan * losses.lsgan_generator_loss(run.discriminator(fake))
     if config.uses_variance and run.stage == 2 and epoch >= w.variance_from_epoch:
         radii = batch["skeleton_radii"] if w.variance_uses_radii else None
         terms["variance"] = w.variance * (losses.variance_loss(outputs["coarse"], batch["skeleton"], radii)
@@ -115,13 +118,15 @@ def train_step(run: Run, batch: dict, epoch: int) -> dict[str, float]:
     with autocast:
         # The complete cloud gives the denoising queries their target patches (AdaPoinTr's scheme).
         outputs = run.model(batch["partial"], batch["complete"])
+    d_loss = None
     if run.discriminator is not None:
         run.discriminator.train()
         # Real and fake clouds of one size: otherwise density alone tells them apart when dense < complete.
-        real = random_subset(batch["complete"], outputs["dense"].shape[1])
+        count = run.config.loss.gan_points or outputs["dense"].shape[1]
+        real = random_subset(batch["complete"], count)
+        fake = random_subset(outputs["dense"].detach(), count)
         with autocast:
-            d_loss = losses.lsgan_discriminator_loss(run.discriminator(real),
-                                                     run.discriminator(outputs["dense"].detach()))
+            d_loss = losses.lsgan_discriminator_loss(run.discriminator(real), run.discriminator(fake))
         run.discriminator_optimizer.zero_grad(set_to_none=True)
         run.scaler.scale(d_loss).backward()
         run.scaler.unscale_(run.discriminator_optimizer)
@@ -135,7 +140,10 @@ def train_step(run: Run, batch: dict, epoch: int) -> dict[str, float]:
     nn.utils.clip_grad_norm_(run.model.parameters(), run.config.train.grad_clip)
     run.scaler.step(run.optimizer)
     run.scaler.update()
-    return {k: float(v.detach()) for k, v in terms.items()}
+    logged = {k: float(v.detach()) for k, v in terms.items()}
+    if d_loss is not None:
+        logged["discriminator"] = float(d_loss.detach())
+    return logged
 
 
 @torch.no_grad()
@@ -349,8 +357,11 @@ class _Logger:
         self.enabled, self.path, self.board = enabled, out / "log.csv", None
         if not enabled:
             return
+        header = ",".join(LOG_COLUMNS) + "\n"
         if not self.path.exists():
-            self.path.write_text(",".join(LOG_COLUMNS) + "\n")
+            self.path.write_text(header)
+        else:
+            _upgrade_log_header(self.path, header)
         try:
             from torch.utils.tensorboard import SummaryWriter
 
@@ -361,9 +372,10 @@ class _Logger:
     def write(self, epoch, stage, lr, totals, val, seconds) -> None:
         if not self.enabled:
             return
+        terms = [f"{totals[t]:.6g}" if t in totals else "" for t in LOG_TERMS if t != "cd_dense"]
         with open(self.path, "a", newline="") as f:
             csv.writer(f).writerow([epoch, stage, f"{lr:.6g}", f"{totals.get('total', 0):.6g}",
-                                    f"{totals.get('cd_dense', 0):.6g}", f"{val:.6g}", f"{seconds:.2f}"])
+                                    f"{totals.get('cd_dense', 0):.6g}", f"{val:.6g}", f"{seconds:.2f}", *terms])
         if self.board is not None:
             for k, v in totals.items():
                 self.board.add_scalar(f"train/{k}", v, epoch)
@@ -372,6 +384,16 @@ class _Logger:
     def close(self) -> None:
         if self.board is not None:
             self.board.close()
+
+
+def _upgrade_log_header(path: Path, header: str) -> None:
+    """Give a log written by an older version the current header; its rows keep their values (new columns empty)."""
+    from real2sim.atomic import atomic_write_bytes
+
+    text = path.read_text()
+    first, _, rest = text.partition("\n")
+    if first + "\n" != header and header.startswith(first):
+        atomic_write_bytes(path, (header + rest).encode())
 
 
 def _distributed_setup() -> tuple[int, int, int]:

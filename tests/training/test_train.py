@@ -71,6 +71,25 @@ def test_resume_continues_exactly_where_it_stopped(branch_dataset, tmp_path):
     assert (tmp_path / "split" / "best.pt").exists()
 
 
+def test_the_adversarial_term_waits_for_its_epoch_and_the_log_has_every_term(branch_dataset, tmp_path):
+    config = tiny("joint-gsv")
+    config = replace(config, loss=replace(config.loss, gan_from_epoch=1, gan_points=256))
+    out = tmp_path / "run"
+    (out).mkdir()
+    (out / "log.csv").write_text("epoch,stage,lr,train_total,train_cd_dense,val_cd_l1_x1000,seconds\n")  # an older log
+    train(config, branch_dataset, out, stage=2, epochs=2, progress=False)
+    rows = list(csv.DictReader(open(out / "log.csv")))
+    assert [r["epoch"] for r in rows] == ["0", "1"]
+    assert rows[0]["train_gan"] == "" and float(rows[1]["train_gan"]) > 0
+    for row in rows:
+        for term in ("cd_coarse", "denoise", "repulsion", "skeleton", "variance", "discriminator"):
+            # Repulsion is 0 while no two dense points are closer than its radius.
+            assert 0 <= float(row[f"train_{term}"]) < float("inf"), term
+    logged = sum(float(v) for k, v in rows[1].items() if k.startswith("train_") and k not in ("train_total",
+                                                                                                "train_discriminator"))
+    assert logged == pytest.approx(float(rows[1]["train_total"]), rel=1e-4)
+
+
 def test_a_checkpoint_of_another_model_is_refused_with_its_keys(branch_dataset, tmp_path, capsys):
     train(tiny("adapointr"), branch_dataset, tmp_path / "a", epochs=1, progress=False)
     with pytest.raises(CheckpointError, match="missing .*skeleton"):
