@@ -64,6 +64,9 @@ class ModelConfig:
     decoder_depth: int = 8
     dense_points: int = 16384
     dense_hidden: int = 512
+    # False: the published head, all dense points generated. True: the last input_points dense points
+    # are the input itself (PoinTr's concatenation), so the head only generates what the scan lacks.
+    dense_keeps_input: bool = False
     skeleton_points: int = 100
     skeleton_hidden: tuple[int, int] = (512, 256)
     skeleton: bool = True
@@ -93,8 +96,10 @@ class ModelConfig:
             problems.append("fps_queries and denoise_queries must not exceed input_points")
         if not 0 < self.queries <= self.coarse_points + self.fps_queries:
             problems.append(f"queries {self.queries} must be in 1..coarse_points + fps_queries")
-        if self.dense_points % self.queries:
-            problems.append(f"dense_points {self.dense_points} is not a multiple of queries {self.queries}")
+        if self.generated_points <= 0 or self.generated_points % self.queries:
+            kept = f" minus input_points {self.input_points}" if self.dense_keeps_input else ""
+            problems.append(f"dense_points {self.dense_points}{kept} is not a positive multiple of queries "
+                            f"{self.queries}")
         if self.knn_k > self.queries or self.knn_k > self.grouper_points[1] or self.grouper_k > self.grouper_points[1]:
             problems.append("knn_k and grouper_k must not exceed the token and query counts")
         if len(self.discriminator_centres) != len(self.discriminator_radii) or any(
@@ -105,9 +110,14 @@ class ModelConfig:
             raise ValueError("ModelConfig: " + "; ".join(problems))
 
     @property
+    def generated_points(self) -> int:
+        """Dense points the dense head generates: all of them, or all but the kept input."""
+        return self.dense_points - (self.input_points if self.dense_keeps_input else 0)
+
+    @property
     def dense_per_query(self) -> int:
         """Offsets the dense head emits per query (32 in the paper)."""
-        return self.dense_points // self.queries
+        return self.generated_points // self.queries
 
     @classmethod
     def paper(cls) -> "ModelConfig":
@@ -506,7 +516,8 @@ class BranchCompletionModel(nn.Module):
     """AdaPoinTr completion plus an optional Point2Skeleton branch (DESIGN.md section 5).
 
     forward(partial (B, N, 3) normalised) returns:
-      coarse (B, Q, 3), dense (B, Q * S, 3); with config.skeleton also skeleton (B, K, 3),
+      coarse (B, Q, 3), dense (B, dense_points, 3): the Q * S generated points, then, with
+      config.dense_keeps_input, the N input points; with config.skeleton also skeleton (B, K, 3),
       skeleton_radii (B, K), skeleton_weights (B, Q, K: softmax over the Q coarse points).
     In training mode with denoise_queries D > 0 it also returns:
       denoise_centres (B, D, 3): the jittered FPS input points used as extra queries;
@@ -576,7 +587,10 @@ class BranchCompletionModel(nn.Module):
         q = self.decoder(queries, query_xyz, memory, proxy_xyz, denoise)
         points = self.dense_head(q, query_xyz, normal=c.queries)
 
-        out = {"coarse": coarse, "dense": points[:, : c.queries].reshape(partial.shape[0], -1, 3)}
+        dense = points[:, : c.queries].reshape(partial.shape[0], -1, 3)
+        if c.dense_keeps_input:
+            dense = torch.cat([dense, partial], dim=1)
+        out = {"coarse": coarse, "dense": dense}
         if denoising is not None:
             out["denoise_centres"] = denoising[0]
             out["denoise_pred"] = points[:, c.queries:].reshape(partial.shape[0], -1, 3)

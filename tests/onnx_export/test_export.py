@@ -49,9 +49,11 @@ def matched_difference(onnx_out: dict, eager: dict, per_query: int) -> float:
         order = np.argmin(((a[:, None] - e[None]) ** 2).sum(-1), axis=1)
         assert len(set(order.tolist())) == len(order), "onnxruntime and torch kept different coarse points"
         worst = max(worst, float(np.abs(a - e[order]).max()))
-        dense_a = onnx_out["dense"][b].reshape(len(a), per_query, 3)
-        dense_e = eager["dense"][b].reshape(len(e), per_query, 3)[order]
-        worst = max(worst, float(np.abs(dense_a - dense_e).max()))
+        generated = len(a) * per_query  # any dense points after these are the kept input, in order
+        dense_a = onnx_out["dense"][b][:generated].reshape(len(a), per_query, 3)
+        dense_e = eager["dense"][b][:generated].reshape(len(e), per_query, 3)[order]
+        worst = max(worst, float(np.abs(dense_a - dense_e).max()),
+                    float(np.abs(onnx_out["dense"][b][generated:] - eager["dense"][b][generated:]).max(initial=0)))
         for name in ("skeleton", "skeleton_radii"):
             if name in eager:
                 worst = max(worst, float(np.abs(onnx_out[name][b] - eager[name][b]).max()))

@@ -8,6 +8,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
+from training import ops  # noqa: E402
 from training.model import (  # noqa: E402
     BranchCompletionModel,
     ModelConfig,
@@ -136,6 +137,22 @@ def test_discriminator_gives_one_logit_per_cloud():
     logits.sum().backward()
     assert clouds.grad is not None and clouds.grad.abs().sum() > 0
     assert all(p.grad is not None for p in discriminator.parameters())
+
+
+def test_dense_output_can_keep_the_input_and_generate_the_rest():
+    config = ModelConfig.tiny(dense_keeps_input=True)
+    model = _model(config).eval()
+    partial = _cloud(2, config.input_points)
+    with torch.no_grad():
+        out = model(partial)
+    assert {k: tuple(v.shape) for k, v in out.items()} == _expected_shapes(config, 2)
+    assert config.dense_per_query * config.queries == config.dense_points - config.input_points
+    assert torch.equal(out["dense"][:, -config.input_points:], partial)
+    # The generated part is the same head's work, not more copies of the input.
+    generated = out["dense"][:, : -config.input_points]
+    assert ops.nearest_neighbour(generated, partial)[0].amax() > 1e-3
+    with pytest.raises(ValueError, match="minus input_points"):
+        ModelConfig.tiny(dense_keeps_input=True, dense_points=ModelConfig.tiny().input_points)
 
 
 def test_config_validation_and_round_trip():
