@@ -134,11 +134,11 @@ def knn(query: Tensor, reference: Tensor, k: int, chunk: int | None = None) -> t
     n = reference.shape[1]
     if k < 1 or k > n:
         raise ValueError(f"k must be in [1, N={n}], got {k}")
-    if chunk is None or query.shape[1] == 0:
+    rows = None if chunk is None else _rows_per_step(chunk, query.shape[0])  # refuses a chunk < 1
+    if rows is None or query.shape[1] == 0:
         d = square_distances(query, reference)
         values, index = d.topk(k, dim=-1, largest=False, sorted=True)
         return values, index
-    rows = _rows_per_step(chunk, query.shape[0])
     parts = [
         knn(query[:, s : s + rows], reference, k, chunk=None)
         for s in range(0, query.shape[1], rows)
@@ -187,8 +187,6 @@ def _nearest_index(a: Tensor, b: Tensor, chunk: int | None) -> Tensor:
     """(B, N, C), (B, M, C) -> (B, N) long index of each a point's nearest b point (no grad)."""
     if b.shape[1] == 0:
         raise ValueError("the reference cloud is empty")
-    if chunk is not None:
-        _rows_per_step(chunk, a.shape[0])  # refuses a chunk < 1
     with torch.no_grad():
         a, b = a.detach(), b.detach()
         # knn's matmul expansion finds a few candidates fast, but its rounding depends on the
