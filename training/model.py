@@ -7,6 +7,7 @@ The architecture follows DESIGN.md section 5 (suptimq/Real-Sim_3D_Branch_Complet
       -> geometry-aware transformer encoder (384-d, depth 6; block 1 graph attention, k = 8)
       -> global feature (384 -> 1024 -> 1024, max over tokens)
       -> 512 coarse points from the global feature + FPS(partial, 256) = 768 candidates
+         (option coarse_from_proxies: the 512 are offsets from the 256 proxies instead)
       -> query ranking (sigmoid score), top 512 = ``coarse``
       -> completion queries -> decoder (depth 8, cross-attends the encoder) -> dense head:
          32 offsets per query added to its coarse point = ``dense`` (B, 16384, 3)
@@ -57,6 +58,10 @@ class ModelConfig:
     global_dim: int = 1024
     coarse_points: int = 512
     coarse_hidden: int = 1024
+    # False: the published coarse head, coarse_points regressed from the global feature alone. True:
+    # coarse_points / grouper_points[1] offsets per encoder proxy, from its token and the global
+    # feature, added to the proxy: the coarse points start on the scan instead of at random.
+    coarse_from_proxies: bool = False
     fps_queries: int = 256
     queries: int = 512
     ranking_hidden: int = 256
@@ -94,6 +99,9 @@ class ModelConfig:
             problems.append(f"encoder_dim {self.encoder_dim} is not divisible by heads {self.heads}")
         if self.fps_queries > self.input_points or self.denoise_queries > self.input_points:
             problems.append("fps_queries and denoise_queries must not exceed input_points")
+        if self.coarse_from_proxies and self.coarse_points % self.grouper_points[1]:
+            problems.append(f"coarse_points {self.coarse_points} is not a multiple of the proxy count "
+                            f"grouper_points[1] {self.grouper_points[1]} (coarse_from_proxies)")
         if not 0 < self.queries <= self.coarse_points + self.fps_queries:
             problems.append(f"queries {self.queries} must be in 1..coarse_points + fps_queries")
         if self.generated_points <= 0 or self.generated_points % self.queries:
@@ -364,6 +372,26 @@ class CoarseHead(nn.Module):
         return self.net(global_feature).reshape(-1, self.points, 3)
 
 
+class ProxyCoarseHead(nn.Module):
+    """Coarse points as offsets from the encoder proxies (SeedFormer's seeds from the scan's own points).
+
+    Each proxy emits coarse_points / P offsets from MLP([token, global]); the offsets move it to
+    where the branch continues or to its unseen side. (B, P, 3), (B, P, D), (B, G) -> (B, coarse_points, 3).
+    """
+
+    def __init__(self, config: ModelConfig):
+        super().__init__()
+        self.per_proxy = config.coarse_points // config.grouper_points[1]
+        self.net = mlp([config.encoder_dim + config.global_dim, config.coarse_hidden, 3 * self.per_proxy])
+
+    def forward(self, proxy_xyz, tokens, global_feature):
+        """(B, P, 3), (B, P, D), (B, G) -> (B, P * per_proxy, 3), each proxy's points together."""
+        batch, proxies = tokens.shape[:2]
+        expanded = global_feature.unsqueeze(1).expand(-1, proxies, -1)
+        offsets = self.net(torch.cat([tokens, expanded], dim=-1)).reshape(batch, proxies, self.per_proxy, 3)
+        return (proxy_xyz.unsqueeze(2) + offsets).reshape(batch, -1, 3)
+
+
 class QueryRanker(nn.Module):
     """Sigmoid score per candidate point; keeps the top `queries` candidates (AdaPoinTr)."""
 
@@ -534,7 +562,7 @@ class BranchCompletionModel(nn.Module):
         self.grouper = DGCNNGrouper(config)
         self.encoder = GeometryAwareEncoder(config)
         self.global_feature = GlobalFeature(config.encoder_dim, config.global_dim)
-        self.coarse_head = CoarseHead(config)
+        self.coarse_head = ProxyCoarseHead(config) if config.coarse_from_proxies else CoarseHead(config)
         self.ranker = QueryRanker(config)
         self.query_generator = QueryGenerator(config)
         self.decoder = QueryDecoder(config)
@@ -574,7 +602,9 @@ class BranchCompletionModel(nn.Module):
         memory = self.encoder(proxy_xyz, proxy_features)
         global_feature = self.global_feature(memory)
         seeds = gather_rows(partial, ops.furthest_point_sample(partial, c.fps_queries))
-        candidates = torch.cat([self.coarse_head(global_feature), seeds], dim=1)
+        generated = (self.coarse_head(proxy_xyz, memory, global_feature) if c.coarse_from_proxies
+                     else self.coarse_head(global_feature))
+        candidates = torch.cat([generated, seeds], dim=1)
         coarse, scores = self.ranker(candidates)
 
         denoising = self._denoising(partial, complete, denoise_points)

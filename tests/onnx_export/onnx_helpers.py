@@ -11,7 +11,7 @@ REPOSITORY_ROOT = Path(__file__).resolve().parents[2]
 
 
 def export_random_model(folder: Path, size: str = "tiny", variant: str | None = None, seed: int = 0) -> tuple[Path, Path]:
-    """(checkpoint, onnx) of a freshly initialised model of a built-in config, via build_run + save_checkpoint."""
+    """(checkpoint, onnx) of a freshly initialised model of a config (built-in name or TOML path), via build_run."""
     torch = pytest.importorskip("torch")
     pytest.importorskip("onnx")
     from onnx_export.export import export_checkpoint
@@ -20,9 +20,10 @@ def export_random_model(folder: Path, size: str = "tiny", variant: str | None = 
 
     torch.manual_seed(seed)
     run = build_run(load_config(size, variant), 1, torch.device("cpu"))
-    checkpoint = folder / f"{size}-{variant or 'default'}.pt"
+    name = f"{Path(size).stem}-{variant or 'default'}"
+    checkpoint = folder / f"{name}.pt"
     save_checkpoint(run, checkpoint)
-    model = folder / f"{size}-{variant or 'default'}.onnx"
+    model = folder / f"{name}.onnx"
     export_checkpoint(checkpoint, model)
     return checkpoint, model
 

@@ -100,6 +100,18 @@ def test_parity_small(tmp_path):
     assert matched < PARITY, (plain, matched)
 
 
+def test_parity_with_coarse_points_from_proxies(tmp_path):
+    from training.config import load_config, resolve_config_path
+
+    tiny = resolve_config_path("tiny").read_text()
+    config = tmp_path / "tiny_proxies.toml"
+    config.write_text(tiny.replace("[model]\n", "[model]\ncoarse_from_proxies = true\n", 1))
+    assert load_config(config).model.coarse_from_proxies
+    checkpoint, path = export_random_model(tmp_path, str(config))
+    plain, matched = parity(checkpoint, path, 2)
+    assert matched < PARITY, (plain, matched)
+
+
 def test_adapointr_variant_has_no_skeleton_outputs(tmp_path):
     _, path = export_random_model(tmp_path, "tiny", "adapointr")
     completer = BranchCompleter(path)

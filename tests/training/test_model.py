@@ -155,6 +155,28 @@ def test_dense_output_can_keep_the_input_and_generate_the_rest():
         ModelConfig.tiny(dense_keeps_input=True, dense_points=ModelConfig.tiny().input_points)
 
 
+def test_coarse_points_can_start_from_the_encoder_proxies():
+    config = ModelConfig.tiny(coarse_from_proxies=True, coarse_points=2 * ModelConfig.tiny().grouper_points[1])
+    model = _model(config)
+    partial = _cloud(2, config.input_points)
+    out = model.eval()(partial)
+    assert {k: tuple(v.shape) for k, v in out.items()} == _expected_shapes(config, 2)
+    out["dense"].sum().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.coarse_head.parameters())
+    # With zero offsets every candidate is a proxy or an FPS seed, so every coarse point is an input point.
+    last = model.coarse_head.net[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.zero_()
+        proxies, tokens = model.grouper(partial)
+        candidates = model.coarse_head(proxies, tokens, torch.zeros(2, config.global_dim))
+        assert torch.equal(candidates, proxies.repeat_interleave(2, dim=1))
+        coarse = model(partial)["coarse"]
+    assert ops.nearest_neighbour(coarse, partial)[0].amax() == 0
+    with pytest.raises(ValueError, match="multiple of the proxy count"):
+        ModelConfig.tiny(coarse_from_proxies=True, coarse_points=ModelConfig.tiny().grouper_points[1] + 1)
+
+
 def test_config_validation_and_round_trip():
     with pytest.raises(ValueError, match="multiple of queries"):
         ModelConfig.tiny(dense_points=500)
