@@ -360,15 +360,15 @@ class GlobalFeature(nn.Module):
 
 
 class CoarseHead(nn.Module):
-    """Coarse points from the global feature: (B, G) -> (B, coarse_points, 3)."""
+    """Coarse points from the global feature alone (the published head): (B, G) -> (B, coarse_points, 3)."""
 
     def __init__(self, config: ModelConfig):
         super().__init__()
         self.points = config.coarse_points
         self.net = mlp([config.global_dim, config.coarse_hidden, 3 * config.coarse_points])
 
-    def forward(self, global_feature):
-        """(B, G) -> (B, coarse_points, 3)."""
+    def forward(self, proxy_xyz, tokens, global_feature):
+        """(B, P, 3), (B, P, D) unused (ProxyCoarseHead's signature), (B, G) -> (B, coarse_points, 3)."""
         return self.net(global_feature).reshape(-1, self.points, 3)
 
 
@@ -602,9 +602,7 @@ class BranchCompletionModel(nn.Module):
         memory = self.encoder(proxy_xyz, proxy_features)
         global_feature = self.global_feature(memory)
         seeds = gather_rows(partial, ops.furthest_point_sample(partial, c.fps_queries))
-        generated = (self.coarse_head(proxy_xyz, memory, global_feature) if c.coarse_from_proxies
-                     else self.coarse_head(global_feature))
-        candidates = torch.cat([generated, seeds], dim=1)
+        candidates = torch.cat([self.coarse_head(proxy_xyz, memory, global_feature), seeds], dim=1)
         coarse, scores = self.ranker(candidates)
 
         denoising = self._denoising(partial, complete, denoise_points)

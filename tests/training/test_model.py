@@ -168,8 +168,9 @@ def test_coarse_points_can_start_from_the_encoder_proxies():
     with torch.no_grad():
         last.weight.zero_()
         last.bias.zero_()
-        proxies, tokens = model.grouper(partial)
-        candidates = model.coarse_head(proxies, tokens, torch.zeros(2, config.global_dim))
+        proxies, features = model.grouper(partial)
+        memory = model.encoder(proxies, features)
+        candidates = model.coarse_head(proxies, memory, model.global_feature(memory))
         assert torch.equal(candidates, proxies.repeat_interleave(2, dim=1))
         coarse = model(partial)["coarse"]
     assert ops.nearest_neighbour(coarse, partial)[0].amax() == 0
