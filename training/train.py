@@ -410,6 +410,31 @@ def _distributed_setup() -> tuple[int, int, int]:
     return world, torch.distributed.get_rank(), local_rank
 
 
+def _flat(document: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in document.items():
+        out.update(_flat(value, f"{prefix}{key}.") if isinstance(value, dict) else {f"{prefix}{key}": value})
+    return out
+
+
+def resumed_config(given: TrainingConfig, saved: dict, source: Path) -> TrainingConfig:
+    """The run's own config from its checkpoint; ConfigError listing the keys where the given config differs.
+
+    A resumed run continues exactly, so it keeps its own settings; a changed setting is refused
+    rather than silently ignored (to change one, start a new run with --init).
+    """
+    # Rebuilt, not compared raw: a checkpoint older than a setting holds no key for it, and means its default.
+    own = config_from_dict({k: v for k, v in saved.items() if k != "source"}, saved["source"])
+    ours, theirs = (_flat({k: v for k, v in c.to_dict().items() if k != "source"}) for c in (given, own))
+    differ = sorted(k for k in ours if ours[k] != theirs[k])
+    if differ:
+        listed = "; ".join(f"{k}: run {theirs[k]!r}, given {ours[k]!r}" for k in differ[:8])
+        raise ConfigError(f"{source}: --resume continues the run's own config, and the given one differs "
+                          f"({listed}{' ...' if len(differ) > 8 else ''}); to change settings, start a new "
+                          "run with --init")
+    return own
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m training.train", description=__doc__.split("\n")[0])
     parser.add_argument("--config", required=True, help="a TOML file or a built-in name: tiny, small, paper")
@@ -426,8 +451,7 @@ def main(argv: list[str] | None = None) -> int:
         config = load_config(args.config, args.variant)
         if args.resume:
             saved = read_checkpoint(args.out / "last.pt")
-            config = config_from_dict({k: v for k, v in saved["config"].items() if k != "source"},
-                                      saved["config"]["source"])
+            config = resumed_config(config, saved["config"], args.out / "last.pt")
         train(config, args.data, args.out, args.stage, args.init, args.resume, args.epochs, not args.no_progress)
     except (ConfigError, CheckpointError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)

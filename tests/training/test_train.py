@@ -71,6 +71,24 @@ def test_resume_continues_exactly_where_it_stopped(branch_dataset, tmp_path):
     assert (tmp_path / "split" / "best.pt").exists()
 
 
+def test_resume_refuses_a_changed_config_and_names_the_keys(branch_dataset, tmp_path, capsys):
+    """--resume keeps the run's own settings, so a different --config is an error, not silently ignored."""
+    from training.config import resolve_config_path
+
+    out = tmp_path / "run"
+    common = ["--data", str(branch_dataset), "--out", str(out), "--no-progress"]
+    assert main(["--config", "tiny", "--epochs", "1", *common]) == 0
+    changed = tmp_path / "tiny_lr.toml"
+    changed.write_text(resolve_config_path("tiny").read_text().replace("lr = 1e-3", "lr = 2e-3"))
+    before = (out / "last.pt").read_bytes()
+    assert main(["--config", str(changed), "--resume", "--epochs", "2", *common]) == 1
+    error = capsys.readouterr().err
+    assert "last.pt" in error and "train.lr: run 0.001, given 0.002" in error and "--init" in error
+    assert (out / "last.pt").read_bytes() == before
+    assert main(["--config", "tiny", "--resume", "--epochs", "2", *common]) == 0
+    assert [r["epoch"] for r in csv.DictReader(open(out / "log.csv"))] == ["0", "1"]
+
+
 def test_the_adversarial_term_waits_for_its_epoch_and_the_log_has_every_term(branch_dataset, tmp_path):
     config = tiny("joint-gsv")
     config = replace(config, loss=replace(config.loss, gan_from_epoch=1, gan_points=256))
