@@ -1,11 +1,12 @@
-"""Trait accuracy of one exported model against the raw partials, on a dataset's test split (the report's rows).
+"""Trait accuracy of one exported model against the raw partials, on one split of a dataset (the report's rows).
 
-    python bench/bench_trait_accuracy.py --model MODEL.onnx --data DATASET [--views 1] [--workers 2]
+    python bench/bench_trait_accuracy.py --model MODEL.onnx --data DATASET [--split test|val] [--views 1] [--workers 2]
 
 Runs the Sim2Real report's measurement (training.sim2real_report) for three rows in one process:
 the raw partial (baseline), the model's completion, and the ground-truth complete cloud (the
 characterizer's floor), with the report's `tiny` budget trait options and pruning rules, and prints
 the table and the model-to-baseline ratios of diameter and angle MAE (below 1: the model helps).
+Choices between models or settings are made on `--split val`; the test split only reports them.
 """
 
 from __future__ import annotations
@@ -26,12 +27,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--model", type=Path, required=True)
     parser.add_argument("--data", type=Path, required=True)
+    parser.add_argument("--split", default="test", help="the split whose branches are measured (default test)")
     parser.add_argument("--views", type=int, default=1, help="views per test branch to measure (default 1)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--threads", type=int, default=2, help="onnxruntime threads")
     args = parser.parse_args()
     config = load_report_config("tiny")
-    branches = test_branches(args.data, config.traits)
+    branches = test_branches(args.data, config.traits, args.split)
     truth = true_decisions(branches, config.pruning)
     rows = (Row("Baseline (raw partial)", "partial"), Row(f"model {args.model.name}", "model"),
             Row("Ground truth (complete)", "complete"))

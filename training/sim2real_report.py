@@ -184,13 +184,13 @@ class TestBranch:
     truth: BranchTraits
 
 
-def test_branches(dataset: Path, options: TraitOptions) -> list[TestBranch]:
-    """Every test-split branch of a dataset with its true traits, in tree then branch order."""
+def test_branches(dataset: Path, options: TraitOptions, split: str = "test") -> list[TestBranch]:
+    """Every branch of one split (test by default) of a dataset with its true traits, in tree then branch order."""
     layout = read_layout(dataset)
     manifest = json.loads((dataset / "manifest.json").read_text())
     branches = []
     for tree in manifest["trees"]:
-        if tree["split"] != "test":
+        if tree["split"] != split:
             continue
         folder = dataset / "trees" / tree["tree_id"]
         record = json.loads((folder / "tree.json").read_text())
@@ -199,15 +199,15 @@ def test_branches(dataset: Path, options: TraitOptions) -> list[TestBranch]:
         for sample_id in tree["samples"]:
             branch = origins[sample_id]
             origin = np.asarray(branch["origin_m"], dtype=np.float64)
-            skeleton = np.load(layout.skeleton_path("test", sample_id))
+            skeleton = np.load(layout.skeleton_path(split, sample_id))
             trunk_local = trunk.centers_m - origin
             truth = reference_branch_traits(skeleton["centers"], skeleton["radii"], trunk_local, trunk.radii_m, options)
             branches.append(TestBranch(
                 sample_id, tree["tree_id"], int(branch["branch_id"]), origin,
-                [layout.partial_path("test", sample_id, v) for v in range(manifest["views"])],
-                layout.complete_path("test", sample_id), trunk_local, trunk.radii_m, truth))
+                [layout.partial_path(split, sample_id, v) for v in range(manifest["views"])],
+                layout.complete_path(split, sample_id), trunk_local, trunk.radii_m, truth))
     if not branches:
-        raise RuntimeError(f"{dataset}: the test split holds no branches (too few trees for a test tree?)")
+        raise RuntimeError(f"{dataset}: the {split} split holds no branches (too few trees for a {split} tree?)")
     return branches
 
 

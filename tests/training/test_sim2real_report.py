@@ -102,3 +102,22 @@ def test_bad_budget_files_and_datasets_are_refused(tmp_path, capsys):
     assert "no such report budget" in capsys.readouterr().err
     assert main(["--budget", "tiny", "--fb-data", str(tmp_path)]) == 1
     assert "no manifest.json" in capsys.readouterr().err
+
+
+def test_branches_of_any_split_come_from_that_splits_trees(report):
+    """Choices are made on val, results reported on test: the two splits' branches never share a tree."""
+    import json
+
+    from training.sim2real_report import test_branches
+
+    dataset = report / "data" / "fb"
+    manifest = json.loads((dataset / "manifest.json").read_text())
+    trees_of = {s: {t["tree_id"] for t in manifest["trees"] if t["split"] == s} for s in ("val", "test")}
+    options = load_report_config("tiny").traits
+    by_split = {s: test_branches(dataset, options, s) for s in ("val", "test")}
+    for split, branches in by_split.items():
+        assert branches and {b.tree_id for b in branches} <= trees_of[split]
+        assert all(f"/{split}/" in str(b.complete_path) and b.truth.diameter_mm > 0 for b in branches)
+    assert not {b.tree_id for b in by_split["val"]} & {b.tree_id for b in by_split["test"]}
+    with pytest.raises(RuntimeError, match="the nonesuch split holds no branches"):
+        test_branches(dataset, options, "nonesuch")
