@@ -287,7 +287,9 @@ def train(config: TrainingConfig, data: Path, out: Path, stage: int = 1, init: P
     torch.manual_seed(config.train.seed)  # the initial weights: the same on every rank and every rerun
     run = build_run(config, stage, device)
     if resume_run:
-        resume(run, read_checkpoint(out / "last.pt"), str(out / "last.pt"))
+        state = read_checkpoint(out / "last.pt")
+        require_same_config(config, state["config"], out / "last.pt")
+        resume(run, state, str(out / "last.pt"))
     elif init is not None:
         load_weights(run.model, read_checkpoint(init)["model"], str(init))
     if world > 1:
@@ -417,11 +419,11 @@ def _flat(document: dict, prefix: str = "") -> dict:
     return out
 
 
-def resumed_config(given: TrainingConfig, saved: dict, source: Path) -> TrainingConfig:
-    """The run's own config from its checkpoint; ConfigError listing the keys where the given config differs.
+def require_same_config(given: TrainingConfig, saved: dict, source: Path) -> None:
+    """Refuse (ConfigError listing the keys) to resume a run whose checkpoint's config differs from the given one.
 
-    A resumed run continues exactly, so it keeps its own settings; a changed setting is refused
-    rather than silently ignored (to change one, start a new run with --init).
+    A resumed run continues exactly, so a changed setting is an error rather than silently
+    mixed into a run trained without it (to change one, start a new run with --init).
     """
     # Rebuilt, not compared raw: a checkpoint older than a setting holds no key for it, and means its default.
     own = config_from_dict({k: v for k, v in saved.items() if k != "source"}, saved["source"])
@@ -429,10 +431,9 @@ def resumed_config(given: TrainingConfig, saved: dict, source: Path) -> Training
     differ = sorted(k for k in ours if ours[k] != theirs[k])
     if differ:
         listed = "; ".join(f"{k}: run {theirs[k]!r}, given {ours[k]!r}" for k in differ[:8])
-        raise ConfigError(f"{source}: --resume continues the run's own config, and the given one differs "
-                          f"({listed}{' ...' if len(differ) > 8 else ''}); to change settings, start a new "
-                          "run with --init")
-    return own
+        raise ConfigError(f"{source}: a resumed run keeps the config it was trained with, and the given one "
+                          f"differs ({listed}{' ...' if len(differ) > 8 else ''}); to change settings, start a "
+                          "new run (--init to keep the weights)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -449,9 +450,6 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         config = load_config(args.config, args.variant)
-        if args.resume:
-            saved = read_checkpoint(args.out / "last.pt")
-            config = resumed_config(config, saved["config"], args.out / "last.pt")
         train(config, args.data, args.out, args.stage, args.init, args.resume, args.epochs, not args.no_progress)
     except (ConfigError, CheckpointError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
