@@ -151,11 +151,12 @@ def validate(run: Run, loader: DataLoader) -> float:
     """Mean CD-l1 x 1000 of the dense output over a loader (normalised units, as the loss sees it)."""
     run.model.eval()
     total, count = 0.0, 0
-    for batch in loader:
-        batch = _to_device(batch, run.device)
-        dense = run.model(batch["partial"])["dense"]
-        total += float(losses.chamfer_l1_per_sample(dense, batch["complete"]).sum())
-        count += len(dense)
+    with torch.no_grad():  # no autograd graph of the forward pass is kept for a backward that never comes
+        for batch in loader:
+            batch = _to_device(batch, run.device)
+            dense = run.model(batch["partial"])["dense"]
+            total += float(losses.chamfer_l1_per_sample(dense, batch["complete"]).sum())
+            count += len(dense)
     total, count = _all_reduce_sum(total, count, run.device)
     return 1000.0 * total / max(count, 1)
 
