@@ -37,18 +37,27 @@ def main() -> None:
     truth = true_decisions(branches, config.pruning)
     rows = (Row("Baseline (raw partial)", "partial"), Row(f"model {args.model.name}", "model"),
             Row("Ground truth (complete)", "complete"))
-    scores = []
+    scores, measured = [], []
     for row in rows:
         start = time.perf_counter()
-        measured = measure_row(row, branches, args.views, args.model if row.cloud == "model" else None,
-                               config.traits, args.threads, args.workers)
-        scores.append(score_row(row, measured, truth, args.views, config.pruning))
+        measured.append(measure_row(row, branches, args.views, args.model if row.cloud == "model" else None,
+                                    config.traits, args.threads, args.workers))
+        scores.append(score_row(row, measured[-1], truth, args.views, config.pruning))
         print(f"[bench] {row.name}: {time.perf_counter() - start:.0f} s", flush=True)
     print(markdown_table(scores))
     baseline, model = scores[0], scores[1]
     print(f"model / baseline: diameter MAE {model.diameter_mm.mae / baseline.diameter_mm.mae:.2f}, "
           f"angle MAE {model.crotch_angle_deg.mae / baseline.crotch_angle_deg.mae:.2f}, "
           f"CD-l1 {model.cd_l1_x1000 / baseline.cd_l1_x1000:.2f}")
+    # The raw scan cannot measure some branches that a completion can; the ratio above then
+    # compares different sets, so the same ratio on the branches both measured follows.
+    for trait in ("diameter_mm", "crotch_angle_deg"):
+        both = [(b, m) for b, m in zip(measured[0], measured[1])
+                if getattr(b.traits, trait) is not None and getattr(m.traits, trait) is not None]
+        errors = [[abs(getattr(x.traits, trait) - getattr(x.branch.truth, trait)) for x in pair] for pair in both]
+        base_mae, model_mae = (sum(e[i] for e in errors) / max(len(errors), 1) for i in (0, 1))
+        print(f"{trait} on the {len(both)} cases both measured: MAE baseline {base_mae:.2f}, model {model_mae:.2f}, "
+              f"ratio {model_mae / base_mae if base_mae else float('nan'):.2f}")
 
 
 if __name__ == "__main__":
