@@ -483,8 +483,15 @@ def main(argv: list[str] | None = None) -> int:
     except ReportConfigError as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
+    from training.config import ConfigError
+    from training.train import CheckpointError
+
     command = "python -m training.sim2real_report " + " ".join(argv if argv is not None else sys.argv[1:])
-    scores = run_report(config, args.out, args.fb_data, args.nb_data, args.threads, command.strip())
+    try:
+        scores = run_report(config, args.out, args.fb_data, args.nb_data, args.threads, command.strip())
+    except (ConfigError, CheckpointError) as error:  # e.g. a model resumed under a changed model config
+        print(f"error: {error}", file=sys.stderr)
+        return 1
     print(markdown_table(scores))
     print(f"\n[report] {args.out / 'report.md'} (figures in {args.out / 'figures'}, tables summary.csv and branches.csv)")
     return 0
