@@ -21,6 +21,7 @@ sys.path.insert(0, str(ROOT))
 
 
 def main() -> None:
+    from real2sim.trait_metrics import error_summary
     from training.sim2real_report import (Row, load_report_config, markdown_table, measure_row, score_row,
                                           test_branches, true_decisions)
 
@@ -54,8 +55,9 @@ def main() -> None:
     for trait in ("diameter_mm", "crotch_angle_deg"):
         both = [(b, m) for b, m in zip(measured[0], measured[1])
                 if getattr(b.traits, trait) is not None and getattr(m.traits, trait) is not None]
-        errors = [[abs(getattr(x.traits, trait) - getattr(x.branch.truth, trait)) for x in pair] for pair in both]
-        base_mae, model_mae = (sum(e[i] for e in errors) / max(len(errors), 1) for i in (0, 1))
+        truth_values = [getattr(b.branch.truth, trait) for b, _ in both]
+        base_mae, model_mae = (error_summary([getattr(pair[i].traits, trait) for pair in both], truth_values).mae
+                               for i in (0, 1))
         print(f"{trait} on the {len(both)} cases both measured: MAE baseline {base_mae:.2f}, model {model_mae:.2f}, "
               f"ratio {model_mae / base_mae if base_mae else float('nan'):.2f}")
 

@@ -126,11 +126,12 @@ def test_branches_of_any_split_come_from_that_splits_trees(report):
 def test_a_model_resumed_under_a_changed_config_is_refused(report, tmp_path, capsys):
     """A longer budget resumes the report's models; a model config changed since they trained is an error."""
     from training.config import resolve_config_path
+    from training.sim2real_report import BUDGET_FOLDER
 
     changed = tmp_path / "tiny_changed.toml"
     changed.write_text(resolve_config_path("tiny").read_text().replace("lr = 1e-3", "lr = 2e-3"))
     budget = tmp_path / "longer.toml"
-    budget.write_text(resolve_config_path("tiny").parent.joinpath("report", "tiny.toml").read_text()
+    budget.write_text((BUDGET_FOLDER / "tiny.toml").read_text()
                       .replace('config = "tiny"', f'config = "{changed}"').replace("epochs = 3", "epochs = 4"))
     stamps = [p.stat().st_mtime_ns for p in sorted((report / "models").glob("*/last.pt"))]
     assert main(["--budget", str(budget), "--out", str(report)]) == 1
