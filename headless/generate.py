@@ -8,7 +8,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 import subprocess
 import sys
 import tempfile
@@ -214,15 +213,15 @@ def _run_workers(args: argparse.Namespace, arguments: list[str], total: int, fin
     from real2sim.progress import progress_bar
 
     trees = args.out / "trees"
+    before = record_times(trees, record)
     logs = [tempfile.TemporaryFile(mode="w+") for _ in range(args.workers)]  # a pipe could fill and stall a worker
     workers = [subprocess.Popen(_worker_command(arguments, f"{i}/{args.workers}"), stdout=subprocess.DEVNULL,
                                 stderr=log) for i, log in enumerate(logs)]
     bar = progress_bar(total, "trees", disable=args.no_progress)
     bar.update(finished)
-    start = time.monotonic()
     while any(w.poll() is None for w in workers):
         time.sleep(0.5)
-        done = _count_records(trees, record, start)
+        done = count_new_records(trees, record, before)
         if done + finished > bar.n:
             bar.update(done + finished - bar.n)
     bar.close()
@@ -236,8 +235,15 @@ def _run_workers(args: argparse.Namespace, arguments: list[str], total: int, fin
     return status
 
 
-def _count_records(trees: Path, record: str, since: float) -> int:
-    return sum(1 for path in trees.glob(f"*/{record}") if os.path.getmtime(path) >= since - 1)
+def record_times(trees: Path, record: str) -> dict[Path, int]:
+    """{tree record path: modification time in ns} for every tree folder's record now."""
+    return {path: path.stat().st_mtime_ns for path in trees.glob(f"*/{record}")}
+
+
+def count_new_records(trees: Path, record: str, before: dict[Path, int]) -> int:
+    """How many tree records were written (new or rewritten) since the snapshot ``before``."""
+    # A snapshot, not a clock: a resumed run's old records must not count as this run's work.
+    return sum(1 for path, mtime in record_times(trees, record).items() if before.get(path) != mtime)
 
 
 def main() -> None:
