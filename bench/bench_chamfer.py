@@ -1,11 +1,14 @@
-"""Chunked chamfer distance against the naive full-matrix one, in the same run.
+"""Chamfer distance: the naive full-matrix one, the chunked brute-force search and the KD-tree search, in the same run.
 
-Both compute PoinTr's CD-l1 per sample, forward and backward (gradients to both clouds):
+All compute PoinTr's CD-l1 per sample, forward and backward (gradients to both clouds):
 
 - naive: the full B x N x M ``square_distances`` matrix (|a|^2 + |b|^2 - 2ab, in autograd),
   min over each axis, sqrt. Its backward keeps B x N x M tensors alive.
-- chunked: ``training.ops.chamfer_distance`` (index search in chunks of ``--chunk`` rows
-  without autograd, then distances of the selected pairs recomputed with autograd).
+- chunked: ``training.ops.chamfer_distance(search="brute")`` (index search in chunks of
+  ``--chunk`` rows without autograd, then distances of the selected pairs recomputed with
+  autograd).
+- kdtree: ``training.ops.chamfer_distance(search="kdtree")`` (the same, the index found by a
+  scipy KD-tree per sample; CPU only). On CPU this is what ``search="auto"`` runs.
 
 Measured per configuration, in a fresh child process each, on random clouds in the unit
 cube (float32): median wall time of ``--repeats`` forward+backward calls after one warm-up,
@@ -65,7 +68,8 @@ def child(method: str, batch: int, n: int, device: str, chunk: int, repeats: int
     gen = torch.Generator().manual_seed(batch * 100003 + n)
     a = torch.rand(batch, n, 3, generator=gen).to(device).requires_grad_(True)
     b = torch.rand(batch, n, 3, generator=gen).to(device).requires_grad_(True)
-    fn = naive_chamfer_l1 if method == "naive" else (lambda x, y: chamfer_distance(x, y, "l1", chunk))
+    search = "kdtree" if method == "kdtree" else "brute"
+    fn = naive_chamfer_l1 if method == "naive" else (lambda x, y: chamfer_distance(x, y, "l1", chunk, search))
     cuda = device.startswith("cuda")
 
     def sync():
@@ -147,26 +151,28 @@ def main() -> None:
             else "peak RSS (ru_maxrss) above the RSS before the call, per fresh child process")
     print(f"device {args.device}, torch {torch.__version__}, threads {torch.get_num_threads()}, "
           f"float32, CD-l1 forward+backward, chunk {args.chunk}; memory = {what}\n")
-    print("| B | N = M | naive time | chunked time | time ratio naive/chunked "
-          "| naive peak | chunked peak | memory ratio naive/chunked | max abs diff |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    budget = torch.cuda.get_device_properties(0).total_memory if args.device.startswith("cuda") else mem_available()
+    cpu = not args.device.startswith("cuda")
+    print("| B | N = M | naive time | chunked time | kdtree time | naive/chunked | chunked/kdtree "
+          "| naive peak | chunked peak | kdtree peak | max abs diff to chunked |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    budget = torch.cuda.get_device_properties(0).total_memory if not cpu else mem_available()
     for batch in args.batches:
         for n in args.sizes:
             chunked = run_one("chunked", batch, n, args)
-            need = 5 * batch * n * n * 4
-            naive = run_one("naive", batch, n, args) if need < budget / 2 else None
             if chunked is None:
                 continue
-            if naive is None:
-                print(f"| {batch} | {n} | skipped (needs ~{need / 2**30:.0f} GiB) | {chunked['time_s']:.3f} s | - "
-                      f"| - | {fmt_mem(chunked['peak_bytes'])} | - | - |", flush=True)
-                continue
-            diff = max(abs(x - y) for x, y in zip(naive["value"], chunked["value"]))
-            print(f"| {batch} | {n} | {naive['time_s']:.3f} s | {chunked['time_s']:.3f} s "
-                  f"| {naive['time_s'] / chunked['time_s']:.2f} | {fmt_mem(naive['peak_bytes'])} "
-                  f"| {fmt_mem(chunked['peak_bytes'])} | {naive['peak_bytes'] / max(chunked['peak_bytes'], 1):.1f} "
-                  f"| {diff:.2e} |", flush=True)
+            need = 5 * batch * n * n * 4
+            naive = run_one("naive", batch, n, args) if need < budget / 2 else None
+            tree = run_one("kdtree", batch, n, args) if cpu else None
+            time_of = lambda r: "-" if r is None else f"{r['time_s']:.3f} s"  # noqa: E731
+            ratio = lambda x, y: "-" if x is None or y is None else f"{x['time_s'] / y['time_s']:.2f}"  # noqa: E731
+            diff = max((abs(x - y) for r in (naive, tree) if r is not None
+                        for x, y in zip(r["value"], chunked["value"])), default=0.0)
+            naive_time = time_of(naive) if naive is not None else f"skipped (needs ~{need / 2**30:.0f} GiB)"
+            print(f"| {batch} | {n} | {naive_time} | {time_of(chunked)} | {time_of(tree)} | {ratio(naive, chunked)} "
+                  f"| {ratio(chunked, tree)} | {fmt_mem(naive and naive['peak_bytes'])} "
+                  f"| {fmt_mem(chunked['peak_bytes'])} | {fmt_mem(tree and tree['peak_bytes'])} | {diff:.2e} |",
+                  flush=True)
 
 
 if __name__ == "__main__":

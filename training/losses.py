@@ -141,8 +141,9 @@ def repulsion_loss(points: Tensor, k: int = 8, radius: float = 0.007, h: float =
     ``radius``), and neighbours at d >= radius contribute 0 (the published term goes negative
     there and pulls far neighbours together). On [0, radius) the term decreases with d, so the
     loss only ever pushes points closer than ``radius`` apart. Exactly coincident points get no
-    gradient (the direction is undefined). The search runs in chunks without autograd; the
-    distances are recomputed from the selected pairs.
+    gradient (the direction is undefined). The neighbour search (``ops.knn_index``: a KD-tree
+    on CPU, chunked brute force elsewhere) runs without autograd; the distances are
+    recomputed from the selected pairs.
     """
     _check_points("points", points)
     batch, n, _ = points.shape
@@ -152,8 +153,7 @@ def repulsion_loss(points: Tensor, k: int = 8, radius: float = 0.007, h: float =
         raise ValueError(f"radius and h must be positive, got {radius}, {h}")
     with _full_precision(points):
         x = _f32(points)
-        with torch.no_grad():
-            _, index = ops.knn(x.detach(), x.detach(), k + 1, chunk=chunk)  # (B, N, k + 1), self among them
+        index = ops.knn_index(x, x, k + 1, chunk=chunk)  # (B, N, k + 1), self among them
         own = torch.arange(n, device=x.device).view(1, n, 1)
         is_self = index == own
         # Rows where duplicates pushed self out of the k + 1: drop the farthest instead.

@@ -13,15 +13,28 @@ Conventions:
   ``nearest_neighbour`` and used by ``chamfer_distance`` are recomputed from the selected
   pairs, so gradients flow to both clouds through exactly those pairs, and no B x N x M
   graph is kept for the backward pass.
+- The nearest-neighbour search behind ``nearest_neighbour``, ``chamfer_distance`` and
+  ``fscore`` runs on a KD-tree (scipy) for finite CPU tensors when scipy is installed, and
+  by brute force otherwise (``search=`` chooses). Both are exact; on CPU the tree is 38x
+  faster at 8 x 16384 points (docs/BENCHMARKS.md): the full-resolution validation chamfer
+  had been half of a training epoch. The model's own ``knn`` stays brute force:
+  it is traced into the ONNX graph.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor
 
+try:  # the KD-tree search is an optional speed-up on CPU; brute force needs nothing
+    from scipy.spatial import cKDTree
+except ImportError:  # pragma: no cover - exercised where scipy is absent
+    cKDTree = None
+
 __all__ = [
     "DEFAULT_CHUNK",
+    "SEARCHES",
     "ball_query",
     "chamfer_distance",
     "furthest_point_sample",
@@ -29,6 +42,7 @@ __all__ = [
     "gather_neighbours",
     "gather_points",
     "knn",
+    "knn_index",
     "nearest_neighbour",
     "square_distances",
 ]
@@ -181,12 +195,54 @@ def _rows_per_step(chunk: int, batch: int) -> int:
 
 
 NEAREST_CANDIDATES = 4
+SEARCHES = ("auto", "brute", "kdtree")
 
 
-def _nearest_index(a: Tensor, b: Tensor, chunk: int | None) -> Tensor:
+def _uses_kdtree(a: Tensor, b: Tensor, search: str) -> bool:
+    if search not in SEARCHES:
+        raise ValueError(f"search must be one of {SEARCHES}, got {search!r}")
+    possible = cKDTree is not None and a.device.type == "cpu" and b.device.type == "cpu"
+    if search == "kdtree" and not possible:
+        raise ValueError("search='kdtree' needs scipy and CPU tensors")
+    # A tree cannot hold NaN or inf; brute force gives such points some index, as before.
+    return search != "brute" and possible and bool(torch.isfinite(a).all() and torch.isfinite(b).all())
+
+
+def _kdtree_knn_index(a: Tensor, b: Tensor, k: int) -> Tensor:
+    """(B, N, C), (B, M, C) CPU -> (B, N, k) long index of each a point's k nearest b points, nearest first."""
+    a64 = a.detach().to(torch.float64).numpy()
+    b64 = b.detach().to(torch.float64).numpy()
+    index = np.zeros(a64.shape[:2] + (k,), dtype=np.int64)
+    if a64.shape[1] == 0:
+        return torch.from_numpy(index)
+    workers = max(1, torch.get_num_threads())
+    for s in range(len(a64)):
+        index[s] = cKDTree(b64[s]).query(a64[s], k=k, workers=workers)[1].reshape(-1, k)
+    return torch.from_numpy(index)
+
+
+def knn_index(query: Tensor, reference: Tensor, k: int, chunk: int | None = DEFAULT_CHUNK,
+              search: str = "auto") -> Tensor:
+    """(B, M, 3) query, (B, N, 3) reference -> (B, M, k) long index of the k nearest, nearest first (no grad).
+
+    The search of ``knn`` for losses (not traced into a model): "kdtree", "brute" (``knn``,
+    chunked) or "auto", as ``nearest_neighbour`` chooses; ties may order differently.
+    """
+    _check_pair(query, reference, ("query", "reference"))
+    if k < 1 or k > reference.shape[1]:
+        raise ValueError(f"k must be in [1, N={reference.shape[1]}], got {k}")
+    if _uses_kdtree(query, reference, search):
+        return _kdtree_knn_index(query, reference, k)
+    with torch.no_grad():
+        return knn(query.detach(), reference.detach(), k, chunk=chunk)[1]
+
+
+def _nearest_index(a: Tensor, b: Tensor, chunk: int | None, search: str = "auto") -> Tensor:
     """(B, N, C), (B, M, C) -> (B, N) long index of each a point's nearest b point (no grad)."""
     if b.shape[1] == 0:
         raise ValueError("the reference cloud is empty")
+    if _uses_kdtree(a, b, search):
+        return _kdtree_knn_index(a, b, 1)[..., 0]
     with torch.no_grad():
         a, b = a.detach(), b.detach()
         # knn's matmul expansion finds a few candidates fast, but its rounding depends on the
@@ -217,39 +273,44 @@ def _safe_sqrt(x: Tensor) -> Tensor:
     return torch.where(positive, torch.sqrt(torch.where(positive, x, torch.ones_like(x))), torch.zeros_like(x))
 
 
-def nearest_neighbour(a: Tensor, b: Tensor, chunk: int | None = DEFAULT_CHUNK) -> tuple[Tensor, Tensor]:
+def nearest_neighbour(a: Tensor, b: Tensor, chunk: int | None = DEFAULT_CHUNK,
+                      search: str = "auto") -> tuple[Tensor, Tensor]:
     """(B, N, 3), (B, M, 3) -> (B, N) Euclidean distance and (B, N) long index of each a's nearest b.
 
-    Memory is bounded by searching max(1, chunk // B) points of every sample at a time
-    (about chunk x M distances); None searches all N at once. The result does
-    not depend on chunk (unless more than NEAREST_CANDIDATES points tie within float
-    rounding). Ties go to the lowest index. Differentiable in a and b through
-    the selected pairs.
+    search: "kdtree" (scipy, CPU; memory O(N + M), chunk unused), "brute", or "auto" (the
+    tree where it can run: scipy installed, CPU tensors, finite points). Brute force bounds
+    memory by searching max(1, chunk // B) points of every sample at a time (about
+    chunk x M distances); None searches all N at once. Its result does not depend on chunk
+    (unless more than NEAREST_CANDIDATES points tie within float rounding) and ties go to
+    the lowest index; the tree finds the same distances, and among exactly tied points it
+    may pick another. Differentiable in a and b through the selected pairs.
     """
     _check_pair(a, b, ("a", "b"))
-    index = _nearest_index(a, b, chunk)
+    index = _nearest_index(a, b, chunk, search)
     return _safe_sqrt(_pair_square_norm(a, b, index)), index
 
 
-def chamfer_distance(a: Tensor, b: Tensor, norm: str = "l1", chunk: int | None = DEFAULT_CHUNK) -> Tensor:
+def chamfer_distance(a: Tensor, b: Tensor, norm: str = "l1", chunk: int | None = DEFAULT_CHUNK,
+                     search: str = "auto") -> Tensor:
     """(B, N, 3), (B, M, 3) -> (B,) chamfer distance per sample, as PoinTr defines it.
 
     l1: (mean_a |a - nn_b(a)| + mean_b |b - nn_a(b)|) / 2 (Euclidean distances);
     l2: mean_a |a - nn_b(a)|^2 + mean_b |b - nn_a(b)|^2 (squared distances, no halving).
-    Chunked as ``nearest_neighbour``; gradients flow through the selected pairs' distances
-    (a zero distance contributes gradient 0 to l1).
+    Searched as ``nearest_neighbour`` (chunk, search); gradients flow through the selected
+    pairs' distances (a zero distance contributes gradient 0 to l1).
     """
     if norm not in ("l1", "l2"):
         raise ValueError(f"norm must be 'l1' or 'l2', got {norm!r}")
     _check_pair(a, b, ("a", "b"))
-    a_to_b = _pair_square_norm(a, b, _nearest_index(a, b, chunk))
-    b_to_a = _pair_square_norm(b, a, _nearest_index(b, a, chunk))
+    a_to_b = _pair_square_norm(a, b, _nearest_index(a, b, chunk, search))
+    b_to_a = _pair_square_norm(b, a, _nearest_index(b, a, chunk, search))
     if norm == "l2":
         return a_to_b.mean(1) + b_to_a.mean(1)
     return (_safe_sqrt(a_to_b).mean(1) + _safe_sqrt(b_to_a).mean(1)) / 2
 
 
-def fscore(pred: Tensor, gt: Tensor, threshold: float, chunk: int | None = DEFAULT_CHUNK) -> Tensor:
+def fscore(pred: Tensor, gt: Tensor, threshold: float, chunk: int | None = DEFAULT_CHUNK,
+           search: str = "auto") -> Tensor:
     """(B, N, 3) prediction, (B, M, 3) ground truth -> (B,) F-score at a distance threshold.
 
     As PoinTr: precision = share of predicted points whose nearest ground-truth point is
@@ -258,8 +319,8 @@ def fscore(pred: Tensor, gt: Tensor, threshold: float, chunk: int | None = DEFAU
     """
     _check_pair(pred, gt, ("pred", "gt"))
     with torch.no_grad():
-        to_gt, _ = nearest_neighbour(pred.detach(), gt.detach(), chunk)
-        to_pred, _ = nearest_neighbour(gt.detach(), pred.detach(), chunk)
+        to_gt, _ = nearest_neighbour(pred.detach(), gt.detach(), chunk, search)
+        to_pred, _ = nearest_neighbour(gt.detach(), pred.detach(), chunk, search)
         precision = (to_gt < threshold).to(pred.dtype).mean(1)
         recall = (to_pred < threshold).to(pred.dtype).mean(1)
         total = precision + recall

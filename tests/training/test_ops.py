@@ -10,6 +10,7 @@ torch = pytest.importorskip("torch")
 from training import ops  # noqa: E402
 
 DTYPES = [torch.float32, torch.float64]
+SEARCHES = ["brute"] + (["kdtree"] if ops.cKDTree is not None else [])
 SHAPES = [(1, 17, 9), (2, 64, 100), (3, 257, 130)]  # (B, N, M)
 
 
@@ -180,6 +181,19 @@ def test_knn_ties_resolved_like_topk(dtype):
     assert torch.equal(d, want_d)
 
 
+@pytest.mark.parametrize("search", SEARCHES)
+@pytest.mark.parametrize("dtype", DTYPES)
+@pytest.mark.parametrize("b,n,m,k", [(1, 17, 9, 1), (2, 64, 100, 9), (3, 257, 130, 5)])
+def test_knn_index_matches_brute_force(dtype, b, n, m, k, search):
+    rng = np.random.default_rng(5 * n + m)
+    q, r = cloud(rng, b, n, dtype, offset=2.0).requires_grad_(True), cloud(rng, b, m, dtype, offset=2.0)
+    idx = ops.knn_index(q, r, k, chunk=7, search=search)
+    assert idx.shape == (b, n, k) and idx.dtype == torch.long and not idx.requires_grad
+    np.testing.assert_array_equal(idx.numpy(), np.argsort(np_sqdist(q.detach().numpy(), r.numpy()), axis=2)[..., :k])
+    with pytest.raises(ValueError, match="k must be in"):
+        ops.knn_index(q, r, m + 1, search=search)
+
+
 def test_knn_validation():
     with pytest.raises(ValueError):
         ops.knn(torch.rand(1, 4, 3), torch.rand(1, 5, 3), 6)
@@ -223,25 +237,27 @@ def test_ball_query_semantics():
 
 # ---- nearest neighbour, chamfer, F-score ------------------------------------------
 
+@pytest.mark.parametrize("search", SEARCHES)
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("b,n,m", SHAPES)
-def test_nearest_neighbour(dtype, b, n, m):
+def test_nearest_neighbour(dtype, b, n, m, search):
     rng = np.random.default_rng(n + 7 * m)
     a, c = cloud(rng, b, n, dtype), cloud(rng, b, m, dtype)
-    dist, idx = ops.nearest_neighbour(a, c, chunk=5)
+    dist, idx = ops.nearest_neighbour(a, c, chunk=5, search=search)
     full = np_sqdist(a.numpy(), c.numpy())
     np.testing.assert_array_equal(idx.numpy(), full.argmin(2))
     np.testing.assert_allclose(dist.numpy(), np.sqrt(full.min(2)), **tol(dtype))
     assert dist.dtype == dtype
 
 
+@pytest.mark.parametrize("search", SEARCHES)
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("norm", ["l1", "l2"])
 @pytest.mark.parametrize("b,n,m", SHAPES)
-def test_chamfer_matches_numpy(dtype, norm, b, n, m):
+def test_chamfer_matches_numpy(dtype, norm, b, n, m, search):
     rng = np.random.default_rng(n * 3 + m)
     a, c = cloud(rng, b, n, dtype), cloud(rng, b, m, dtype)
-    got = ops.chamfer_distance(a, c, norm=norm, chunk=33)
+    got = ops.chamfer_distance(a, c, norm=norm, chunk=33, search=search)
     assert got.shape == (b,) and got.dtype == dtype
     np.testing.assert_allclose(got.numpy(), np_chamfer(a.numpy(), c.numpy(), norm), **tol(dtype))
 
@@ -271,16 +287,60 @@ def test_chunked_equals_unchunked_exactly(dtype, norm):
     rng = np.random.default_rng(13)
     a = cloud(rng, 3, 301, dtype, scale=0.2, offset=5.0).requires_grad_(True)
     c = cloud(rng, 3, 177, dtype, scale=0.2, offset=5.0).requires_grad_(True)
-    ref = ops.chamfer_distance(a, c, norm=norm, chunk=None)
+    ref = ops.chamfer_distance(a, c, norm=norm, chunk=None, search="brute")
     ref_grad = torch.autograd.grad(ref.sum(), (a, c))
-    ref_nn = ops.nearest_neighbour(a, c, chunk=None)
+    ref_nn = ops.nearest_neighbour(a, c, chunk=None, search="brute")
     for chunk in (1, 3, 64, 1000, 10**6):
-        got = ops.chamfer_distance(a, c, norm=norm, chunk=chunk)
+        got = ops.chamfer_distance(a, c, norm=norm, chunk=chunk, search="brute")
         assert torch.equal(got, ref)
         for g, r in zip(torch.autograd.grad(got.sum(), (a, c)), ref_grad):
             assert torch.equal(g, r)
-        nn = ops.nearest_neighbour(a, c, chunk=chunk)
+        nn = ops.nearest_neighbour(a, c, chunk=chunk, search="brute")
         assert torch.equal(nn[0], ref_nn[0]) and torch.equal(nn[1], ref_nn[1])
+
+
+@pytest.mark.skipif(ops.cKDTree is None, reason="scipy is not installed")
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_kdtree_search_gives_the_brute_force_pairs_and_gradients(dtype):
+    # A branch-like cloud far from the origin, where the brute-force matmul expansion rounds most.
+    rng = np.random.default_rng(29)
+    a = cloud(rng, 2, 2000, dtype, scale=0.05, offset=3.0).requires_grad_(True)
+    c = cloud(rng, 2, 1500, dtype, scale=0.05, offset=3.0).requires_grad_(True)
+    brute_nn = ops.nearest_neighbour(a, c, search="brute")
+    tree_nn = ops.nearest_neighbour(a, c, search="kdtree")
+    assert torch.equal(tree_nn[1], brute_nn[1]) and torch.equal(tree_nn[0], brute_nn[0])
+    for norm in ("l1", "l2"):
+        brute = ops.chamfer_distance(a, c, norm=norm, search="brute")
+        tree = ops.chamfer_distance(a, c, norm=norm, search="kdtree")
+        assert torch.equal(tree, brute)
+        for g, r in zip(torch.autograd.grad(tree.sum(), (a, c)), torch.autograd.grad(brute.sum(), (a, c))):
+            assert torch.equal(g, r)
+    auto = ops.chamfer_distance(a, c)  # CPU, finite, scipy present: the tree
+    assert torch.equal(auto, ops.chamfer_distance(a, c, search="kdtree"))
+
+
+@pytest.mark.skipif(ops.cKDTree is None, reason="scipy is not installed")
+def test_kdtree_search_on_ties_and_empty_queries_and_nan():
+    ref = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [1, 0, 0], [2, 0, 0]]])
+    query = torch.tensor([[[0.5, 0, 0], [1, 0, 0], [1.9, 0, 0]]])
+    dist, idx = ops.nearest_neighbour(query, ref, search="kdtree")
+    assert torch.allclose(dist, torch.tensor([[0.5, 0.0, 0.1]]))  # the same distance whichever tied point
+    assert idx[0, 1] in (1, 2) and idx[0, 2] == 3
+    empty = ops.nearest_neighbour(torch.zeros(1, 0, 3), ref, search="kdtree")
+    assert empty[0].shape == (1, 0) and empty[1].dtype == torch.long
+    with_nan = query.clone()
+    with_nan[0, 0, 0] = float("nan")
+    # A tree cannot hold NaN: "auto" falls back to brute force and answers as it always did.
+    assert torch.equal(ops.nearest_neighbour(with_nan, ref)[1], ops.nearest_neighbour(with_nan, ref, search="brute")[1])
+
+
+def test_search_choice_is_validated():
+    a = torch.rand(1, 5, 3)
+    with pytest.raises(ValueError, match="search must be one of"):
+        ops.chamfer_distance(a, a, search="octree")
+    if torch.cuda.is_available():
+        with pytest.raises(ValueError, match="needs scipy and CPU tensors"):
+            ops.nearest_neighbour(a.cuda(), a.cuda(), search="kdtree")
 
 
 def test_chamfer_rejects_unknown_norm():
@@ -288,12 +348,13 @@ def test_chamfer_rejects_unknown_norm():
         ops.chamfer_distance(torch.rand(1, 3, 3), torch.rand(1, 3, 3), norm="l3")
 
 
+@pytest.mark.parametrize("search", SEARCHES)
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("threshold", [0.01, 0.05, 0.2])
-def test_fscore_matches_numpy(dtype, threshold):
+def test_fscore_matches_numpy(dtype, threshold, search):
     rng = np.random.default_rng(17)
     p, g = cloud(rng, 3, 200, dtype), cloud(rng, 3, 150, dtype)
-    got = ops.fscore(p, g, threshold, chunk=50)
+    got = ops.fscore(p, g, threshold, chunk=50, search=search)
     assert got.shape == (3,) and got.dtype == dtype
     np.testing.assert_allclose(got.numpy(), np_fscore(p.numpy(), g.numpy(), threshold), **tol(dtype))
 
