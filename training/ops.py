@@ -14,8 +14,8 @@ Conventions:
   pairs, so gradients flow to both clouds through exactly those pairs, and no B x N x M
   graph is kept for the backward pass.
 - The nearest-neighbour search behind ``nearest_neighbour``, ``chamfer_distance`` and
-  ``fscore`` runs on a KD-tree (scipy) for finite CPU tensors when scipy is installed, and
-  by brute force otherwise (``search=`` chooses). Both are exact; on CPU the tree is 38x
+  ``fscore`` runs on a KD-tree (scipy) for finite CPU tensors of at least 1024 x 1024 pairs
+  when scipy is installed, and by brute force otherwise (``search=`` chooses). Both are exact; on CPU the tree is 38x
   faster at 8 x 16384 points (docs/BENCHMARKS.md): the full-resolution validation chamfer
   had been half of a training epoch. The model's own ``knn`` stays brute force:
   it is traced into the ONNX graph.
@@ -196,6 +196,10 @@ def _rows_per_step(chunk: int, batch: int) -> int:
 
 NEAREST_CANDIDATES = 4
 SEARCHES = ("auto", "brute", "kdtree")
+# "auto" builds trees only from this many pairs per sample (N x M): below it a tree's fixed cost
+# loses to brute force (CD-l1 forward+backward, 2 cores: 256^2 points 1.3 ms brute, 12 ms tree;
+# 1024^2 even; 2048^2 48 ms brute, 29 ms tree, 3x at B = 8), and the `tiny` step slowed 1.8x.
+KDTREE_MIN_PAIRS = 1 << 20
 
 
 def _uses_kdtree(a: Tensor, b: Tensor, search: str) -> bool:
@@ -204,8 +208,12 @@ def _uses_kdtree(a: Tensor, b: Tensor, search: str) -> bool:
     possible = cKDTree is not None and a.device.type == "cpu" and b.device.type == "cpu"
     if search == "kdtree" and not possible:
         raise ValueError("search='kdtree' needs scipy and CPU tensors")
+    if search == "brute" or not possible:
+        return False
+    if search == "auto" and a.shape[1] * b.shape[1] < KDTREE_MIN_PAIRS:
+        return False
     # A tree cannot hold NaN or inf; brute force gives such points some index, as before.
-    return search != "brute" and possible and bool(torch.isfinite(a).all() and torch.isfinite(b).all())
+    return bool(torch.isfinite(a).all() and torch.isfinite(b).all())
 
 
 def _kdtree_knn_index(a: Tensor, b: Tensor, k: int) -> Tensor:
@@ -278,7 +286,8 @@ def nearest_neighbour(a: Tensor, b: Tensor, chunk: int | None = DEFAULT_CHUNK,
     """(B, N, 3), (B, M, 3) -> (B, N) Euclidean distance and (B, N) long index of each a's nearest b.
 
     search: "kdtree" (scipy, CPU; memory O(N + M), chunk unused), "brute", or "auto" (the
-    tree where it can run: scipy installed, CPU tensors, finite points). Brute force bounds
+    tree where it can run and pays: scipy installed, CPU tensors, finite points, at least
+    KDTREE_MIN_PAIRS = N x M pairs per sample). Brute force bounds
     memory by searching max(1, chunk // B) points of every sample at a time (about
     chunk x M distances); None searches all N at once. Its result does not depend on chunk
     (unless more than NEAREST_CANDIDATES points tie within float rounding) and ties go to

@@ -328,10 +328,20 @@ def test_kdtree_search_on_ties_and_empty_queries_and_nan():
     assert idx[0, 1] in (1, 2) and idx[0, 2] == 3
     empty = ops.nearest_neighbour(torch.zeros(1, 0, 3), ref, search="kdtree")
     assert empty[0].shape == (1, 0) and empty[1].dtype == torch.long
-    with_nan = query.clone()
-    with_nan[0, 0, 0] = float("nan")
+
+
+@pytest.mark.skipif(ops.cKDTree is None, reason="scipy is not installed")
+def test_auto_search_uses_the_tree_only_where_it_pays_and_can_run():
+    small = torch.rand(1, 100, 3)
+    large_a, large_b = torch.rand(1, 1100, 3), torch.rand(1, 1000, 3)
+    assert not ops._uses_kdtree(small, small, "auto")  # below KDTREE_MIN_PAIRS brute force is faster
+    assert ops._uses_kdtree(small, small, "kdtree")
+    assert ops._uses_kdtree(large_a, large_b, "auto") and not ops._uses_kdtree(large_a, large_b, "brute")
+    large_a[0, 0, 0] = float("nan")
     # A tree cannot hold NaN: "auto" falls back to brute force and answers as it always did.
-    assert torch.equal(ops.nearest_neighbour(with_nan, ref)[1], ops.nearest_neighbour(with_nan, ref, search="brute")[1])
+    assert not ops._uses_kdtree(large_a, large_b, "auto")
+    assert torch.equal(ops.nearest_neighbour(large_a, large_b)[1],
+                       ops.nearest_neighbour(large_a, large_b, search="brute")[1])
 
 
 def test_search_choice_is_validated():
