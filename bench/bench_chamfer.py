@@ -122,8 +122,8 @@ def run_one(method, batch, n, args) -> dict | None:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def fmt_mem(x):
-    return "skipped" if x is None else f"{x / 2**20:,.0f} MiB"
+def fmt_mem(x, missing="skipped"):
+    return missing if x is None else f"{x / 2**20:,.0f} MiB"
 
 
 def main() -> None:
@@ -171,7 +171,7 @@ def main() -> None:
             naive_time = time_of(naive) if naive is not None else f"skipped (needs ~{need / 2**30:.0f} GiB)"
             print(f"| {batch} | {n} | {naive_time} | {time_of(chunked)} | {time_of(tree)} | {ratio(naive, chunked)} "
                   f"| {ratio(chunked, tree)} | {fmt_mem(naive and naive['peak_bytes'])} "
-                  f"| {fmt_mem(chunked['peak_bytes'])} | {fmt_mem(tree and tree['peak_bytes'])} | {diff:.2e} |",
+                  f"| {fmt_mem(chunked['peak_bytes'])} | {fmt_mem(tree and tree['peak_bytes'], '-')} | {diff:.2e} |",
                   flush=True)
 
 
