@@ -13,12 +13,12 @@ Conventions:
   ``nearest_neighbour`` and used by ``chamfer_distance`` are recomputed from the selected
   pairs, so gradients flow to both clouds through exactly those pairs, and no B x N x M
   graph is kept for the backward pass.
-- The nearest-neighbour search behind ``nearest_neighbour``, ``chamfer_distance`` and
-  ``fscore`` runs on a KD-tree (scipy) for finite CPU tensors of at least 1024 x 1024 pairs
-  when scipy is installed, and by brute force otherwise (``search=`` chooses). Both are exact; on CPU the tree is 38x
-  faster at 8 x 16384 points (docs/BENCHMARKS.md): the full-resolution validation chamfer
-  had been half of a training epoch. The model's own ``knn`` stays brute force:
-  it is traced into the ONNX graph.
+- The nearest-neighbour search behind ``nearest_neighbour``, ``chamfer_distance``, ``fscore``
+  and ``knn_index`` runs on a KD-tree (scipy) for finite CPU tensors of at least 1024 x 1024
+  pairs when scipy is installed, and by brute force otherwise (``search=`` chooses). Both
+  are exact; on CPU the tree is 38x faster at 8 x 16384 points (docs/BENCHMARKS.md): the
+  full-resolution validation chamfer had been half of a training epoch. The model's own
+  ``knn`` stays brute force: it is traced into the ONNX graph.
 """
 
 from __future__ import annotations
@@ -212,8 +212,11 @@ def _uses_kdtree(a: Tensor, b: Tensor, search: str) -> bool:
         return False
     if search == "auto" and a.shape[1] * b.shape[1] < KDTREE_MIN_PAIRS:
         return False
-    # A tree cannot hold NaN or inf; brute force gives such points some index, as before.
-    return bool(torch.isfinite(a).all() and torch.isfinite(b).all())
+    finite = bool(torch.isfinite(a).all() and torch.isfinite(b).all())
+    if search == "kdtree" and not finite:
+        raise ValueError("search='kdtree' needs finite points (a KD-tree cannot hold NaN or inf)")
+    # Under "auto", brute force gives non-finite points some index, as it always did.
+    return finite
 
 
 def _kdtree_knn_index(a: Tensor, b: Tensor, k: int) -> Tensor:
@@ -285,11 +288,11 @@ def nearest_neighbour(a: Tensor, b: Tensor, chunk: int | None = DEFAULT_CHUNK,
                       search: str = "auto") -> tuple[Tensor, Tensor]:
     """(B, N, 3), (B, M, 3) -> (B, N) Euclidean distance and (B, N) long index of each a's nearest b.
 
-    search: "kdtree" (scipy, CPU; memory O(N + M), chunk unused), "brute", or "auto" (the
-    tree where it can run and pays: scipy installed, CPU tensors, finite points, at least
-    KDTREE_MIN_PAIRS = N x M pairs per sample). Brute force bounds
-    memory by searching max(1, chunk // B) points of every sample at a time (about
-    chunk x M distances); None searches all N at once. Its result does not depend on chunk
+    search: "kdtree" (scipy, CPU, finite points; memory O(N + M), chunk unused), "brute",
+    or "auto" (the tree where it can run and pays: scipy installed, CPU tensors, finite
+    points, at least KDTREE_MIN_PAIRS = N x M pairs per sample). Brute force bounds memory
+    by searching max(1, chunk // B) points of every sample at a time (about chunk x M
+    distances); None searches all N at once. Its result does not depend on chunk
     (unless more than NEAREST_CANDIDATES points tie within float rounding) and ties go to
     the lowest index; the tree finds the same distances, and among exactly tied points it
     may pick another. Differentiable in a and b through the selected pairs.

@@ -340,6 +340,8 @@ def test_auto_search_uses_the_tree_only_where_it_pays_and_can_run():
     large_a[0, 0, 0] = float("nan")
     # A tree cannot hold NaN: "auto" falls back to brute force and answers as it always did.
     assert not ops._uses_kdtree(large_a, large_b, "auto")
+    with pytest.raises(ValueError, match="needs finite points"):
+        ops.nearest_neighbour(large_a, large_b, search="kdtree")
     assert torch.equal(ops.nearest_neighbour(large_a, large_b)[1],
                        ops.nearest_neighbour(large_a, large_b, search="brute")[1])
 
