@@ -19,6 +19,8 @@ Conventions:
   are exact; on CPU the tree is 38x faster at 8 x 16384 points (docs/BENCHMARKS.md): the
   full-resolution validation chamfer had been half of a training epoch. The model's own
   ``knn`` stays brute force: it is traced into the ONNX graph.
+- ``furthest_point_sample`` runs its loop in numpy on CPU tensors outside a trace (6-16x
+  faster, docs/BENCHMARKS.md) and in torch ops otherwise; both pick the same indices.
 """
 
 from __future__ import annotations
@@ -69,12 +71,31 @@ def _check_pair(a: Tensor, b: Tensor, names: tuple[str, str]) -> None:
 def furthest_point_sample(points: Tensor, count: int) -> Tensor:
     """(B, N, 3) points -> (B, count) long indices chosen by greedy furthest point sampling."""
     _check_cloud("points", points)
-    batch, n, channels = points.shape
+    n = points.shape[1]
     if count < 0 or count > n:
         raise ValueError(f"count must be in [0, N={n}], got {count}")
     # Sampling picks indices only; no gradient is defined, and detaching keeps the
     # count-step loop from building a graph.
     points = points.detach()
+    if count == 0:
+        return torch.zeros((points.shape[0], 0), dtype=torch.long, device=points.device)
+    if _fps_in_numpy(points):
+        return _furthest_point_sample_numpy(points, count)
+    return _furthest_point_sample_torch(points, count)
+
+
+def _fps_in_numpy(points: Tensor) -> bool:
+    # The loop is count steps of tiny ops: on a CPU, torch's per-op dispatch and threading cost
+    # 15-19x more than numpy's (8 x 4096 -> 128 points: 590 ms against 31 ms, docs/BENCHMARKS.md),
+    # and FPS had been the largest single cost of a joint training step. A traced or compiled
+    # graph (the ONNX export) needs the torch loop, and so does any other device.
+    return (points.device.type == "cpu" and points.dtype in (torch.float32, torch.float64)
+            and not (torch.jit.is_tracing() or torch.onnx.is_in_onnx_export() or torch.compiler.is_compiling()))
+
+
+def _furthest_point_sample_torch(points: Tensor, count: int) -> Tensor:
+    """furthest_point_sample in torch ops, traceable; points (B, N, C) detached, count >= 1."""
+    batch, n, channels = points.shape
     # Squared distance from every point to the selected set; +inf so the first step's
     # minimum is simply the distance to the first pick.
     nearest = torch.full((batch, n), float("inf"), dtype=points.dtype, device=points.device)
@@ -89,10 +110,32 @@ def furthest_point_sample(points: Tensor, count: int) -> Tensor:
         # argmax returns the first maximum, so ties (and exhausted duplicates, where all
         # remaining distances are 0) resolve to the lowest index, like numpy.
         farthest = nearest.argmax(dim=1)
-    if not selected:
-        return torch.zeros((batch, 0), dtype=torch.long, device=points.device)
     # Collected and stacked rather than written into a buffer: no in-place index writes.
     return torch.stack(selected, dim=1)
+
+
+def _furthest_point_sample_numpy(points: Tensor, count: int) -> Tensor:
+    """The same picks as _furthest_point_sample_torch (the same float ops in the same order), in numpy."""
+    coordinates = np.ascontiguousarray(points.numpy().transpose(0, 2, 1))  # (B, C, N): rows are contiguous
+    batch, channels, n = coordinates.shape
+    nearest = np.full((batch, n), np.inf, dtype=coordinates.dtype)
+    square, term = np.empty_like(nearest), np.empty_like(nearest)
+    selected = np.zeros((batch, count), dtype=np.int64)
+    samples, farthest = np.arange(batch), np.zeros(batch, dtype=np.int64)
+    for i in range(count):
+        selected[:, i] = farthest
+        centre = coordinates[samples, :, farthest]  # (B, C)
+        # (dx^2 + dy^2) + dz^2, left to right as torch's sum over the last dimension adds them
+        # (the tests compare both loops' picks for equality).
+        np.subtract(coordinates[:, 0], centre[:, :1], out=square)
+        np.multiply(square, square, out=square)
+        for c in range(1, channels):
+            np.subtract(coordinates[:, c], centre[:, c : c + 1], out=term)
+            np.multiply(term, term, out=term)
+            np.add(square, term, out=square)
+        np.minimum(nearest, square, out=nearest)
+        farthest = nearest.argmax(axis=1)
+    return torch.from_numpy(selected)
 
 
 def gather_points(points: Tensor, index: Tensor) -> Tensor:

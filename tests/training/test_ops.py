@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -72,12 +74,17 @@ def np_fscore(p, g, th):
 
 # ---- furthest point sampling -------------------------------------------------------
 
+FPS_LOOPS = {"public": ops.furthest_point_sample, "torch": ops._furthest_point_sample_torch,
+             "numpy": ops._furthest_point_sample_numpy}
+
+
+@pytest.mark.parametrize("loop", sorted(FPS_LOOPS))
 @pytest.mark.parametrize("dtype", DTYPES)
 @pytest.mark.parametrize("b,n,count", [(1, 10, 10), (2, 100, 17), (4, 513, 128)])
-def test_fps_matches_numpy_greedy(dtype, b, n, count):
+def test_fps_matches_numpy_greedy(loop, dtype, b, n, count):
     rng = np.random.default_rng(n + count)
     pts = cloud(rng, b, n, dtype, scale=3.0, offset=-1.0)
-    got = ops.furthest_point_sample(pts, count)
+    got = FPS_LOOPS[loop](pts, count)
     assert got.dtype == torch.long and got.shape == (b, count)
     np.testing.assert_array_equal(got.numpy(), np_fps(pts.numpy(), count))
     assert (got[:, 0] == 0).all()
@@ -93,6 +100,36 @@ def test_fps_count_validation_and_edges():
     assert ops.furthest_point_sample(pts, 0).shape == (2, 0)
     full = ops.furthest_point_sample(pts, 5)
     assert sorted(full[0].tolist()) == list(range(5))
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_fps_torch_and_numpy_loops_pick_the_same_points(dtype):
+    # The training step runs the numpy loop, the exported model the torch one: they must agree
+    # exactly, on a cloud far from the origin, with duplicated points and exact ties.
+    rng = np.random.default_rng(7)
+    pts = cloud(rng, 8, 4096, dtype, scale=0.3, offset=100.0)
+    pts[:, 2000:2100] = pts[:, :100]  # duplicates
+    grid = torch.stack(torch.meshgrid(*[torch.arange(4.0)] * 3, indexing="ij"), -1).reshape(1, 64, 3)
+    for cloud_ in (pts, grid.to(dtype).expand(2, -1, -1)):
+        count = min(256, cloud_.shape[1])
+        assert torch.equal(ops._furthest_point_sample_torch(cloud_, count),
+                           ops._furthest_point_sample_numpy(cloud_, count))
+
+
+def test_fps_traces_as_a_graph_not_as_constants():
+    # Under tracing (the ONNX export) the torch loop must run: indices picked in numpy would be
+    # recorded as constants and the traced graph would give the example's picks for every input.
+    class Sampler(torch.nn.Module):
+        def forward(self, points):
+            return ops.furthest_point_sample(points, 6)
+
+    rng = np.random.default_rng(3)
+    example, other = cloud(rng, 1, 50, torch.float32), cloud(rng, 1, 50, torch.float32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        traced = torch.jit.trace(Sampler(), (example,))
+    assert torch.equal(traced(other), ops.furthest_point_sample(other, 6))
+    assert not torch.equal(ops.furthest_point_sample(other, 6), ops.furthest_point_sample(example, 6))
 
 
 def test_fps_is_deterministic_and_ignores_grad():
