@@ -651,8 +651,8 @@ class SetAbstractionMSG(nn.Module):
         """xyz (B, N, 3), features (B, N, C) or None -> centres (B, M, 3), features (B, M, dim_out)."""
         centres = gather_rows(xyz, ops.furthest_point_sample(xyz, self.centres))
         scales = []
-        for radius, samples, net in zip(self.radii, self.samples, self.mlps):
-            index = ops.ball_query(centres, xyz, radius, samples)
+        groups = ops.ball_query_scales(centres, xyz, list(zip(self.radii, self.samples)))
+        for index, net in zip(groups, self.mlps):
             grouped = ops.gather_neighbours(xyz, index) - centres.unsqueeze(2)
             if features is not None:
                 grouped = torch.cat([grouped, ops.gather_neighbours(features, index)], dim=-1)

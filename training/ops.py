@@ -38,6 +38,7 @@ __all__ = [
     "DEFAULT_CHUNK",
     "SEARCHES",
     "ball_query",
+    "ball_query_scales",
     "chamfer_distance",
     "furthest_point_sample",
     "fscore",
@@ -212,22 +213,36 @@ def ball_query(query: Tensor, reference: Tensor, radius: float, k: int) -> Tenso
     point inside the ball gets its nearest neighbour in every slot, so every group holds
     a real, nearby point. k may exceed N (the extra slots are filled the same way).
     """
+    return ball_query_scales(query, reference, [(radius, k)])[0]
+
+
+def ball_query_scales(query: Tensor, reference: Tensor, scales) -> list[Tensor]:
+    """``ball_query`` at several (radius, k) scales of one centre set: a list of (B, M, k_i) long indices.
+
+    The distance matrix and each centre's nearest point are computed once for all scales
+    (PointNet++'s multi-scale grouping queries the same centres three times).
+    """
     _check_pair(query, reference, ("query", "reference"))
     n = reference.shape[1]
-    if k < 1 or n < 1:
-        raise ValueError(f"need k >= 1 and N >= 1, got k={k}, N={n}")
+    scales = [(float(radius), int(k)) for radius, k in scales]
+    if n < 1 or any(k < 1 for _, k in scales):
+        raise ValueError(f"need k >= 1 and N >= 1, got scales {scales}, N={n}")
     d = square_distances(query, reference)  # (B, M, N)
     order = torch.arange(n, device=reference.device).expand(d.shape)
-    # Key = the point's index inside the ball, N (a sentinel larger than any index)
-    # outside; the k smallest keys are then the first k in-ball points in index order.
-    key = torch.where(d < radius * radius, order, torch.full_like(order, n))
-    if k > n:
-        key = torch.cat([key, torch.full_like(key[..., :1], n).expand(-1, -1, k - n)], -1)
-    first_k = key.topk(k, dim=-1, largest=False, sorted=True).values
-    found = first_k < n
+    sentinel = torch.full_like(order, n)
     nearest = d.argmin(dim=-1, keepdim=True)
-    first = torch.where(found[..., :1], first_k[..., :1], nearest)
-    return torch.where(found, first_k, first.expand_as(first_k))
+    groups = []
+    for radius, k in scales:
+        # Key = the point's index inside the ball, N (a sentinel larger than any index)
+        # outside; the k smallest keys are then the first k in-ball points in index order.
+        key = torch.where(d < radius * radius, order, sentinel)
+        if k > n:
+            key = torch.cat([key, sentinel[..., :1].expand(-1, -1, k - n)], -1)
+        first_k = key.topk(k, dim=-1, largest=False, sorted=True).values
+        found = first_k < n
+        first = torch.where(found[..., :1], first_k[..., :1], nearest)
+        groups.append(torch.where(found, first_k, first.expand_as(first_k)))
+    return groups
 
 
 def _rows_per_step(chunk: int, batch: int) -> int:

@@ -272,6 +272,18 @@ def test_ball_query_semantics():
     assert wide == list(range(10)) + [0, 0]
 
 
+def test_ball_query_scales_equal_one_query_per_scale():
+    rng = np.random.default_rng(11)
+    q, r = cloud(rng, 3, 40, torch.float32), cloud(rng, 3, 500, torch.float32)
+    scales = [(0.05, 4), (0.1, 16), (0.3, 32), (0.02, 8)]  # the last finds nothing for some centres
+    groups = ops.ball_query_scales(q, r, scales)
+    assert [g.shape for g in groups] == [(3, 40, k) for _, k in scales]
+    for (radius, k), got in zip(scales, groups):
+        np.testing.assert_array_equal(got.numpy(), np_ball_query(q.numpy(), r.numpy(), radius, k))
+    with pytest.raises(ValueError):
+        ops.ball_query_scales(q, r, [(0.1, 4), (0.2, 0)])
+
+
 # ---- nearest neighbour, chamfer, F-score ------------------------------------------
 
 @pytest.mark.parametrize("search", SEARCHES)
