@@ -87,7 +87,7 @@ def furthest_point_sample(points: Tensor, count: int) -> Tensor:
 
 def _fps_in_numpy(points: Tensor) -> bool:
     # The loop is count steps of tiny ops: on a CPU, torch's per-op dispatch and threading cost
-    # 15-19x more than numpy's (8 x 4096 -> 128 points: 590 ms against 31 ms, docs/BENCHMARKS.md),
+    # 6-16x more than numpy's (8 x 4096 -> 128 points: 233 ms against 15 ms, docs/BENCHMARKS.md),
     # and FPS had been the largest single cost of a joint training step. A traced or compiled
     # graph (the ONNX export) needs the torch loop, and so does any other device.
     return (points.device.type == "cpu" and points.dtype in (torch.float32, torch.float64)
