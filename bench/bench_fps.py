@@ -4,7 +4,7 @@
 trace, and in torch ops otherwise. Both pick the same indices (checked here, and by the tests).
 Each shape is timed as the median of ``--repeats`` calls of each loop, the two alternating so
 that a noisy machine slows both alike, on random float32 clouds. ``--step`` also times one
-``small`` training step (the given variant, a synthetic tube batch of 8) with each loop.
+``small`` training step (the given variant, bench_training's random batch of 8) with each loop.
 
     python bench/bench_fps.py [--threads 2] [--repeats 7] [--step joint-gsv]
 """
@@ -37,24 +37,11 @@ def alternate(calls: dict, repeats: int) -> dict[str, float]:
     return {name: statistics.median(values) for name, values in times.items()}
 
 
-def tube_batch(config, batch: int = 8) -> dict:
-    """A branch-like synthetic training batch: points on a cylinder of radius 0.03 along z."""
-    import torch
-
-    def tube(count):
-        t = torch.rand(batch, count) * 2 - 1
-        a = torch.rand(batch, count) * 6.283
-        return torch.stack([0.03 * torch.cos(a), 0.03 * torch.sin(a), t], -1)
-
-    return {"partial": tube(config.model.input_points), "complete": tube(config.model.dense_points),
-            "skeleton": tube(config.model.skeleton_points) * torch.tensor([0.0, 0.0, 1.0]),
-            "skeleton_radii": torch.full((batch, config.model.skeleton_points), 0.03)}
-
-
 def time_step(variant: str, repeats: int) -> dict[str, float]:
     """Median seconds of a small training step with the numpy FPS loop and with the torch one."""
     import torch
 
+    from bench_training import synthetic_batch
     from training import ops
     from training.config import load_config
     from training.train import build_run, train_step
@@ -62,7 +49,7 @@ def time_step(variant: str, repeats: int) -> dict[str, float]:
     config = load_config("small", variant)
     torch.manual_seed(0)
     run = build_run(config, 2, torch.device("cpu"))
-    batch = tube_batch(config)
+    batch = synthetic_batch(config, 8, run.device)
     in_numpy = ops._fps_in_numpy
 
     def step(use_numpy: bool):

@@ -23,6 +23,18 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
+def synthetic_batch(config, batch: int, device) -> dict:
+    """A random training batch of the dataset's shapes: partial (B, input_points, 3), complete 16384, skeleton 100."""
+    import torch
+
+    sample = {
+        "partial": torch.rand(batch, config.model.input_points, 3) * 2 - 1,
+        "complete": torch.rand(batch, 16384, 3) * 2 - 1,
+        "skeleton": torch.rand(batch, 100, 3) * 2 - 1, "skeleton_radii": torch.rand(batch, 100) * 0.05,
+    }
+    return {k: v.to(device) for k, v in sample.items()}
+
+
 def measure(size: str, batch: int, steps: int) -> dict:
     import torch
 
@@ -32,12 +44,7 @@ def measure(size: str, batch: int, steps: int) -> dict:
     torch.manual_seed(0)
     config = load_config(size)
     run = build_run(config, 2, torch.device("cuda" if torch.cuda.is_available() else "cpu"))
-    n = config.model.input_points
-    sample = {
-        "partial": torch.rand(batch, n, 3) * 2 - 1, "complete": torch.rand(batch, 16384, 3) * 2 - 1,
-        "skeleton": torch.rand(batch, 100, 3) * 2 - 1, "skeleton_radii": torch.rand(batch, 100) * 0.05,
-    }
-    sample = {k: v.to(run.device) for k, v in sample.items()}
+    sample = synthetic_batch(config, batch, run.device)
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     train_step(run, sample, epoch=0)
     start = time.perf_counter()
