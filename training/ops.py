@@ -19,8 +19,9 @@ Conventions:
   are exact; on CPU the tree is 38x faster at 8 x 16384 points (docs/BENCHMARKS.md): the
   full-resolution validation chamfer had been half of a training epoch. The model's own
   ``knn`` stays brute force: it is traced into the ONNX graph.
-- ``furthest_point_sample`` runs its loop in numpy on CPU tensors outside a trace (6-16x
-  faster, docs/BENCHMARKS.md) and in torch ops otherwise; both pick the same indices.
+- ``furthest_point_sample`` runs its loop in numpy on CPU tensors outside a trace (2-4x
+  faster alone, 6-16x beside another torch process: docs/BENCHMARKS.md) and in torch ops
+  otherwise; both pick the same indices.
 """
 
 from __future__ import annotations
@@ -86,9 +87,9 @@ def furthest_point_sample(points: Tensor, count: int) -> Tensor:
 
 
 def _fps_in_numpy(points: Tensor) -> bool:
-    # The loop is count steps of tiny ops: on a CPU, torch's per-op dispatch and threading cost
-    # 6-16x more than numpy's (8 x 4096 -> 128 points: 233 ms against 15 ms, docs/BENCHMARKS.md),
-    # and FPS had been the largest single cost of a joint training step. A traced or compiled
+    # The loop is count steps of tiny ops: on a CPU, torch's per-op dispatch and thread hand-offs
+    # cost 2-4x more than numpy's alone and 6-16x beside another torch process (8 x 4096 -> 128
+    # points: 49 against 13 ms, 233 against 15 ms; docs/BENCHMARKS.md). A traced or compiled
     # graph (the ONNX export) needs the torch loop, and so does any other device.
     return (points.device.type == "cpu" and points.dtype in (torch.float32, torch.float64)
             and not (torch.jit.is_tracing() or torch.onnx.is_in_onnx_export() or torch.compiler.is_compiling()))
