@@ -127,6 +127,7 @@ def test_fps_traces_as_a_graph_not_as_constants():
     example, other = cloud(rng, 1, 50, torch.float32), cloud(rng, 1, 50, torch.float32)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        warnings.simplefilter("ignore", DeprecationWarning)  # torch.jit.trace is what the ONNX export uses
         traced = torch.jit.trace(Sampler(), (example,))
     assert torch.equal(traced(other), ops.furthest_point_sample(other, 6))
     assert not torch.equal(ops.furthest_point_sample(other, 6), ops.furthest_point_sample(example, 6))
