@@ -276,7 +276,8 @@ def test_ball_query_semantics():
 def test_ball_query_scales_equal_one_query_per_scale():
     rng = np.random.default_rng(11)
     q, r = cloud(rng, 3, 40, torch.float32), cloud(rng, 3, 500, torch.float32)
-    scales = [(0.05, 4), (0.1, 16), (0.3, 32), (0.02, 8)]  # the last finds nothing for some centres
+    scales = [(0.05, 4), (0.1, 16), (0.3, 32), (0.02, 8)]
+    assert (np_sqdist(q.numpy(), r.numpy()).min(-1) >= 0.02 ** 2).any()  # the last scale has empty balls
     groups = ops.ball_query_scales(q, r, scales)
     assert [g.shape for g in groups] == [(3, 40, k) for _, k in scales]
     for (radius, k), got in zip(scales, groups):
