@@ -2,8 +2,9 @@
 
     python bench/bench_trait_accuracy.py --model MODEL.onnx --data DATASET [--split test|val] [--views 1] [--workers 2]
 
-Runs the Sim2Real report's measurement (training.sim2real_report) for three rows in one process:
-the raw partial (baseline), the model's completion, and the ground-truth complete cloud (the
+Runs the Sim2Real report's measurement (training.sim2real_report) for its rows in one process: the
+raw partial (baseline), the model's completion, the scan with the completion where the scan cannot
+measure ("scan first", derived from the two), and the ground-truth complete cloud (the
 characterizer's floor), with the report's `tiny` budget trait options and pruning rules, and prints
 the table and the model-to-baseline ratios of diameter and angle MAE (below 1: the model helps).
 Choices between models or settings are made on `--split val`; the test split only reports them.
@@ -22,8 +23,8 @@ sys.path.insert(0, str(ROOT))
 
 def main() -> None:
     from real2sim.trait_metrics import error_summary
-    from training.sim2real_report import (Row, load_report_config, markdown_table, measure_row, score_row,
-                                          test_branches, true_decisions)
+    from training.sim2real_report import (BASELINE, Row, load_report_config, markdown_table, measure_row,
+                                          scan_first_measurements, score_row, test_branches, true_decisions)
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--model", type=Path, required=True)
@@ -36,20 +37,25 @@ def main() -> None:
     config = load_report_config("tiny")
     branches = test_branches(args.data, config.traits, args.split)
     truth = true_decisions(branches, config.pruning)
-    rows = (Row("Baseline (raw partial)", "partial"), Row(f"model {args.model.name}", "model"),
+    model_row = Row(f"model {args.model.name}", "model")
+    rows = (BASELINE, model_row, Row(f"{model_row.name}, scan first", "scan-first", completes=model_row.name),
             Row("Ground truth (complete)", "complete"))
     scores, measured = [], []
     for row in rows:
         start = time.perf_counter()
-        measured.append(measure_row(row, branches, args.views, args.model if row.cloud == "model" else None,
-                                    config.traits, args.threads, args.workers))
+        if row.cloud == "scan-first":
+            measured.append(scan_first_measurements(row, measured[0], measured[1]))
+        else:
+            measured.append(measure_row(row, branches, args.views, args.model if row.cloud == "model" else None,
+                                        config.traits, args.threads, args.workers))
         scores.append(score_row(row, measured[-1], truth, args.views, config.pruning))
         print(f"[bench] {row.name}: {time.perf_counter() - start:.0f} s", flush=True)
     print(markdown_table(scores))
-    baseline, model = scores[0], scores[1]
-    print(f"model / baseline: diameter MAE {model.diameter_mm.mae / baseline.diameter_mm.mae:.2f}, "
-          f"angle MAE {model.crotch_angle_deg.mae / baseline.crotch_angle_deg.mae:.2f}, "
-          f"CD-l1 {model.cd_l1_x1000 / baseline.cd_l1_x1000:.2f}")
+    baseline = scores[0]
+    for model in scores[1:3]:
+        print(f"{model.row} / baseline: diameter MAE {model.diameter_mm.mae / baseline.diameter_mm.mae:.2f}, "
+              f"angle MAE {model.crotch_angle_deg.mae / baseline.crotch_angle_deg.mae:.2f}, "
+              f"CD-l1 {model.cd_l1_x1000 / baseline.cd_l1_x1000:.2f}")
     # The raw scan cannot measure some branches that a completion can; the ratio above then
     # compares different sets, so the same ratio on the branches both measured follows.
     for trait in ("diameter_mm", "crotch_angle_deg"):

@@ -781,6 +781,32 @@ def measure_branch(points_m: np.ndarray, skeleton_centres_m: np.ndarray | None =
     return traits
 
 
+def fill_unmeasured(primary: BranchTraits, fallback: BranchTraits, primary_name: str = "scan",
+                    fallback_name: str = "completion") -> BranchTraits:
+    """primary's traits, each one primary could not measure taken from fallback (named in method and reasons).
+
+    For a scan and its completion: the scan is trusted where it measures, the completion fills in
+    where it cannot. The geometry (junction, direction, polyline, radii) comes with the diameter:
+    from fallback when its diameter was used, else from primary.
+    """
+    diameter_source = fallback if primary.diameter_mm is None and fallback.diameter_mm is not None else primary
+    merged = BranchTraits(
+        reasons={}, method=dict(primary.method), junction_m=diameter_source.junction_m,
+        direction=diameter_source.direction, polyline_m=diameter_source.polyline_m, radii_m=diameter_source.radii_m,
+        diameter_arc_m=diameter_source.diameter_arc_m)
+    for name in TRAITS:
+        value = getattr(primary, name)
+        if value is None and getattr(fallback, name) is not None:
+            value = getattr(fallback, name)
+            merged.method[name] = f"from {fallback_name} ({primary.reasons.get(name, 'not measured')})"
+        elif value is None:
+            merged.reasons[name] = "; ".join(
+                f"{source}: {traits.reasons[name]}" for source, traits in ((primary_name, primary), (fallback_name, fallback))
+                if name in traits.reasons) or "not measured"
+        setattr(merged, name, value)
+    return merged
+
+
 def _end_along(points: np.ndarray, start: np.ndarray, direction: np.ndarray, reach_m: float) -> np.ndarray:
     """The farthest point's projection beyond start (3,) along unit direction, among points within reach of that ray."""
     rel = points - start

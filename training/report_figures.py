@@ -43,7 +43,8 @@ def trait_scatter(measurements: dict, trait: str, label: str, folder: Path) -> P
     plt = _pyplot()
     rows = list(measurements)
     columns = 3
-    figure, axes = plt.subplots(int(np.ceil(len(rows) / columns)), columns, figsize=(12, 7.5), squeeze=False)
+    panel_rows = int(np.ceil(len(rows) / columns))
+    figure, axes = plt.subplots(panel_rows, columns, figsize=(12, 0.5 + 3.5 * panel_rows), squeeze=False)
     every = np.concatenate([np.concatenate(_pairs(m, trait)) for m in measurements.values()] + [np.zeros(0)])
     low, high = (float(every.min()), float(every.max())) if len(every) else (0.0, 1.0)
     for ax, row in zip(axes.flat, rows):

@@ -5,7 +5,8 @@
 Builds the FB (tall-spindle) and NB (Nozeran) datasets when missing, trains (or resumes, or
 reuses) one model per row, exports each to ONNX and completes every view of every held-out
 FB test branch with the torch-free runtime, then measures the traits of the raw, completed and
-ground-truth clouds and scores them, and the pruning decisions they lead to, against the truth
+ground-truth clouds (and, per model, the scan with the completion filling what the scan cannot
+measure) and scores them, and the pruning decisions they lead to, against the truth
 (real2sim.reference_traits). Every step keeps its files under OUT, so a rerun continues.
 """
 
@@ -32,7 +33,7 @@ from real2sim.pruning import PruningRules, prune
 from real2sim.qsm import read_qsm
 from real2sim.reference_traits import reference_branch_traits
 from real2sim.trait_metrics import ErrorSummary, cut_score, error_summary
-from real2sim.traits import BranchTraits, TraitOptions, measure_branch
+from real2sim.traits import BranchTraits, TraitOptions, fill_unmeasured, measure_branch
 
 BUDGET_FOLDER = Path(__file__).parent / "configs" / "report"
 DEFAULT_OUT = Path("reports") / "quickstart"
@@ -79,23 +80,27 @@ class Row:
     """One row of the table: how its clouds are made."""
 
     name: str
-    cloud: str  # "partial", "complete" or "model"
+    cloud: str  # "partial", "complete", "model" or "scan-first" (the scan, a model's completion where it cannot)
     variant: str | None = None
     trained_on: str | None = None  # "fb" or "nb"
+    completes: str | None = None  # scan-first: the model row whose measurements fill the scan's gaps
 
     @property
     def slug(self) -> str:
         return self.name.lower().replace(" ", "-").replace("(", "").replace(")", "")
 
 
-ROWS = (
-    Row("Baseline (raw partial)", "partial"),
+BASELINE = Row("Baseline (raw partial)", "partial")
+MODEL_ROWS = (
     Row("AdaPoinTr-NB", "model", "adapointr", "nb"),
     Row("AdaPoinTr-FB", "model", "adapointr", "fb"),
     Row("Joint-GS-FB", "model", "joint-gs", "fb"),
     Row("Joint-GSV-FB", "model", "joint-gsv", "fb"),
-    Row("Ground truth (complete)", "complete"),
 )
+# Measured on validation (docs/training.md): at the `small` budget a completion measures the views its
+# scan cannot about as well as the scan measures the others, but worse where the scan can.
+SCAN_FIRST_ROWS = tuple(Row(f"{row.name}, scan first", "scan-first", completes=row.name) for row in MODEL_ROWS)
+ROWS = (BASELINE, *MODEL_ROWS, *SCAN_FIRST_ROWS, Row("Ground truth (complete)", "complete"))
 GENERATORS = {"fb": "tall-spindle", "nb": "nozeran"}
 
 
@@ -279,6 +284,22 @@ def measure_row(row: Row, branches: list[TestBranch], views: int, onnx_path: Pat
     return measurements
 
 
+def scan_first_measurements(row: Row, scan: list[Measurement], completed: list[Measurement]) -> list[Measurement]:
+    """Per view of each branch, the scan's traits with the completion's where the scan cannot measure one.
+
+    The row's cloud and CD are those of the cloud its diameter came from.
+    """
+    by_view = {(m.branch.sample_id, m.view): m for m in completed}
+    measurements = []
+    for from_scan in scan:
+        from_completion = by_view[(from_scan.branch.sample_id, from_scan.view)]
+        traits = fill_unmeasured(from_scan.traits, from_completion.traits, "scan", "completion")
+        source = from_scan if from_scan.traits.diameter_mm is not None or traits.diameter_mm is None else from_completion
+        measurements.append(Measurement(row.name, from_scan.branch, from_scan.view, traits, source.cd_l1_x1000,
+                                        source.cloud_m))
+    return measurements
+
+
 # --------------------------------------------------------------------------- scoring
 
 def decisions_by_tree(items: list[tuple[str, object, BranchTraits]], rules: PruningRules) -> dict:
@@ -421,6 +442,8 @@ How to read it:
 - MAE, MAPE and RMSE are over the cases where the trait could be measured (the last column says how many);
   CD-l1 x 1000 is in mm against the complete cloud; cut precision / recall pool every view of every test tree
   (a precision or recall with no cut to count is shown as 0).
+- A "scan first" row measures the raw scan and takes a trait from that model's completion only where the scan
+  cannot measure it; its CD is that of the cloud its diameter came from.
 - The ground-truth row is the characterizer's own floor.
 
 {figure_lines}
@@ -439,20 +462,26 @@ def run_report(config: ReportConfig, out: Path, fb_data: Path | None = None, nb_
     branches = test_branches(data["fb"], config.traits)
     views = len(branches[0].partial_paths)
     truth = true_decisions(branches, config.pruning)
-    measurements = {row.name: measure_row(row, branches, views, models.get(row.name), config.traits, threads,
-                                          config.data.workers) for row in ROWS}
+    measurements = {}
+    for row in ROWS:  # the scan-first rows come after the baseline and the model rows they combine
+        measurements[row.name] = (
+            scan_first_measurements(row, measurements[BASELINE.name], measurements[row.completes])
+            if row.cloud == "scan-first" else
+            measure_row(row, branches, views, models.get(row.name), config.traits, threads, config.data.workers))
     scores = [score_row(row, measurements[row.name], truth, views, config.pruning) for row in ROWS]
     decisions = {row.name: row_decisions(measurements[row.name], views, config.pruning) for row in ROWS}
 
     from training.report_figures import error_histograms, pruning_map, trait_scatter
 
     figures_dir = out / "figures"
+    # The histograms overlay every row; the scan-first rows repeat the baseline's errors where it measures.
+    own_clouds = {row.name: measurements[row.name] for row in ROWS if row.cloud != "scan-first"}
     figures = {
         "diameter, predicted vs true": trait_scatter(measurements, "diameter_mm", "diameter (mm)", figures_dir),
         "crotch angle, predicted vs true": trait_scatter(measurements, "crotch_angle_deg", "crotch angle (deg)",
                                                          figures_dir),
-        "diameter errors": error_histograms(measurements, "diameter_mm", "diameter error (mm)", figures_dir),
-        "crotch angle errors": error_histograms(measurements, "crotch_angle_deg", "crotch angle error (deg)",
+        "diameter errors": error_histograms(own_clouds, "diameter_mm", "diameter error (mm)", figures_dir),
+        "crotch angle errors": error_histograms(own_clouds, "crotch_angle_deg", "crotch angle error (deg)",
                                                 figures_dir),
         "pruning map": pruning_map(branches, measurements, decisions, truth, figures_dir),
     }

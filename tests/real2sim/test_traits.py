@@ -283,3 +283,27 @@ def test_generated_dataset_base_diameters(capsys):
               f"{(errors < 3).mean():.0%} within 3 mm; vs true radius at the measured arc {local_errors.mean():.2f} mm")
     assert (errors < 3.0).mean() >= 0.75
     assert local_errors.mean() < 0.5
+
+
+def test_fill_unmeasured_trusts_the_primary_and_fills_only_its_gaps():
+    from real2sim.traits import BranchTraits, fill_unmeasured
+
+    line = np.array([[0.0, 0, 0], [0.1, 0, 0]])
+    scan = BranchTraits(diameter_mm=None, crotch_angle_deg=55.0, length_cm=None, height_cm=120.0,
+                        reasons={"diameter_mm": "arc too short", "length_cm": "no tip"}, method={"ghosts": "none"},
+                        polyline_m=line)
+    completion = BranchTraits(diameter_mm=14.0, crotch_angle_deg=70.0, length_cm=None, height_cm=121.0,
+                              reasons={"length_cm": "too sparse"}, polyline_m=line * 2)
+    merged = fill_unmeasured(scan, completion)
+    # Measured by the scan: kept, whatever the completion says.
+    assert merged.crotch_angle_deg == 55.0 and merged.height_cm == 120.0
+    # Unmeasured by the scan: the completion's value, and the method says where it came from and why.
+    assert merged.diameter_mm == 14.0 and "from completion (arc too short)" == merged.method["diameter_mm"]
+    assert merged.polyline_m is completion.polyline_m  # geometry follows the diameter's source
+    # Measured by neither: still None, with both reasons, never a silent gap.
+    assert merged.length_cm is None
+    assert merged.reasons == {"length_cm": "scan: no tip; completion: too sparse"}
+    assert merged.method["ghosts"] == "none" and scan.diameter_mm is None  # inputs untouched
+    both = fill_unmeasured(completion, scan)
+    assert both.diameter_mm == 14.0 and both.polyline_m is completion.polyline_m
+

@@ -76,6 +76,27 @@ def test_per_branch_table_matches_the_summary(report):
         assert {r["decision"] for r in mine} <= {"keep", "cut", "shorten"}
 
 
+def test_scan_first_rows_keep_the_scan_and_fill_in_from_their_model(report):
+    from training.sim2real_report import BASELINE, SCAN_FIRST_ROWS
+
+    rows = list(csv.DictReader((report / "branches.csv").open()))
+    by_row = {}
+    for r in rows:
+        by_row.setdefault(r["row"], {})[(r["tree_id"], r["branch_id"], r["view"])] = r
+    scan = by_row[BASELINE.name]
+    summary = _summary(report)
+    for row in SCAN_FIRST_ROWS:
+        mine, model = by_row[row.name], by_row[row.completes]
+        assert set(mine) == set(scan) == set(model)
+        for case, measured in mine.items():
+            for trait in ("diameter_mm", "crotch_angle_deg", "length_cm"):
+                expected = scan[case][trait] or model[case][trait]  # "" where unmeasured
+                assert measured[trait] == expected, (row.name, case, trait)
+        for trait in ("diameter", "angle"):
+            assert float(summary[row.name][f"{trait}_measured_percent"]) >= max(
+                float(summary[name][f"{trait}_measured_percent"]) for name in (BASELINE.name, row.completes))
+
+
 def test_a_rerun_reuses_data_and_models(report, capfd):
     """Datasets and models are kept: a second run rebuilds no tree and retrains no model."""
     from training.sim2real_report import ensure_dataset, ensure_model
