@@ -783,11 +783,12 @@ def measure_branch(points_m: np.ndarray, skeleton_centres_m: np.ndarray | None =
 
 def fill_unmeasured(primary: BranchTraits, fallback: BranchTraits, primary_name: str = "scan",
                     fallback_name: str = "completion") -> BranchTraits:
-    """primary's traits, each one primary could not measure taken from fallback (named in method and reasons).
+    """primary's traits, each one primary could not measure taken from fallback; inputs are not changed.
 
     For a scan and its completion: the scan is trusted where it measures, the completion fills in
-    where it cannot. The geometry (junction, direction, polyline, radii) comes with the diameter:
-    from fallback when its diameter was used, else from primary.
+    where it cannot. ``method[trait]`` names the source of each filled trait and why primary had
+    none; a trait neither measures keeps both reasons. The geometry (junction, direction, polyline,
+    radii) comes with the diameter: from fallback when its diameter was used, else from primary.
     """
     diameter_source = fallback if primary.diameter_mm is None and fallback.diameter_mm is not None else primary
     merged = BranchTraits(
@@ -798,11 +799,11 @@ def fill_unmeasured(primary: BranchTraits, fallback: BranchTraits, primary_name:
         value = getattr(primary, name)
         if value is None and getattr(fallback, name) is not None:
             value = getattr(fallback, name)
-            merged.method[name] = f"from {fallback_name} ({primary.reasons.get(name, 'not measured')})"
+            merged.method[name] = f"from {fallback_name} ({primary_name}: {primary.reasons.get(name, 'not measured')})"
         elif value is None:
-            merged.reasons[name] = "; ".join(
-                f"{source}: {traits.reasons[name]}" for source, traits in ((primary_name, primary), (fallback_name, fallback))
-                if name in traits.reasons) or "not measured"
+            sources = ((primary_name, primary), (fallback_name, fallback))
+            reasons = [f"{source}: {traits.reasons[name]}" for source, traits in sources if name in traits.reasons]
+            merged.reasons[name] = "; ".join(reasons) or "not measured"
         setattr(merged, name, value)
     return merged
 

@@ -298,7 +298,7 @@ def test_fill_unmeasured_trusts_the_primary_and_fills_only_its_gaps():
     # Measured by the scan: kept, whatever the completion says.
     assert merged.crotch_angle_deg == 55.0 and merged.height_cm == 120.0
     # Unmeasured by the scan: the completion's value, and the method says where it came from and why.
-    assert merged.diameter_mm == 14.0 and "from completion (arc too short)" == merged.method["diameter_mm"]
+    assert merged.diameter_mm == 14.0 and merged.method["diameter_mm"] == "from completion (scan: arc too short)"
     assert merged.polyline_m is completion.polyline_m  # geometry follows the diameter's source
     # Measured by neither: still None, with both reasons, never a silent gap.
     assert merged.length_cm is None
