@@ -332,6 +332,10 @@ def train(config: TrainingConfig, data: Path, out: Path, stage: int = 1, init: P
             save_checkpoint(run, out / "last.pt")
             logger.write(epoch, stage, config.train.lr * factor, totals, val, _now() - start)
     logger.close()
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        # Every rank leaves together: a rank that tore its process group down while rank 0 was still
+        # writing the last checkpoint was seen to abort inside gloo (SIGABRT, a CI run of the DDP test).
+        torch.distributed.barrier()
     return run
 
 
