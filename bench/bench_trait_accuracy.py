@@ -23,8 +23,8 @@ sys.path.insert(0, str(ROOT))
 
 def main() -> None:
     from real2sim.trait_metrics import error_summary
-    from training.sim2real_report import (BASELINE, Row, load_report_config, markdown_table, measure_row,
-                                          scan_first_measurements, score_row, test_branches, true_decisions)
+    from training.sim2real_report import (BASELINE, Row, load_report_config, markdown_table, measure_rows,
+                                          score_row, test_branches, true_decisions)
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--model", type=Path, required=True)
@@ -40,16 +40,12 @@ def main() -> None:
     model_row = Row(f"model {args.model.name}", "model")
     rows = (BASELINE, model_row, Row(f"{model_row.name}, scan first", "scan-first", completes=model_row.name),
             Row("Ground truth (complete)", "complete"))
-    scores, measured = [], []
-    for row in rows:
-        start = time.perf_counter()
-        if row.cloud == "scan-first":
-            measured.append(scan_first_measurements(row, measured[0], measured[1]))
-        else:
-            measured.append(measure_row(row, branches, args.views, args.model if row.cloud == "model" else None,
-                                        config.traits, args.threads, args.workers))
-        scores.append(score_row(row, measured[-1], truth, args.views, config.pruning))
-        print(f"[bench] {row.name}: {time.perf_counter() - start:.0f} s", flush=True)
+    start = time.perf_counter()
+    by_row = measure_rows(rows, branches, args.views, {model_row.name: args.model}, config.traits, args.threads,
+                          args.workers)
+    print(f"[bench] measured in {time.perf_counter() - start:.0f} s", flush=True)
+    measured = [by_row[row.name] for row in rows]
+    scores = [score_row(row, m, truth, args.views, config.pruning) for row, m in zip(rows, measured)]
     print(markdown_table(scores))
     baseline = scores[0]
     for model in scores[1:3]:

@@ -781,6 +781,11 @@ def measure_branch(points_m: np.ndarray, skeleton_centres_m: np.ndarray | None =
     return traits
 
 
+def diameter_from_fallback(primary: BranchTraits, fallback: BranchTraits) -> bool:
+    """Whether fill_unmeasured takes the diameter (and the geometry with it) from fallback."""
+    return primary.diameter_mm is None and fallback.diameter_mm is not None
+
+
 def fill_unmeasured(primary: BranchTraits, fallback: BranchTraits, primary_name: str = "scan",
                     fallback_name: str = "completion") -> BranchTraits:
     """primary's traits, each one primary could not measure taken from fallback; inputs are not changed.
@@ -790,7 +795,7 @@ def fill_unmeasured(primary: BranchTraits, fallback: BranchTraits, primary_name:
     none; a trait neither measures keeps both reasons. The geometry (junction, direction, polyline,
     radii) comes with the diameter: from fallback when its diameter was used, else from primary.
     """
-    diameter_source = fallback if primary.diameter_mm is None and fallback.diameter_mm is not None else primary
+    diameter_source = fallback if diameter_from_fallback(primary, fallback) else primary
     merged = BranchTraits(
         reasons={}, method=dict(primary.method), junction_m=diameter_source.junction_m,
         direction=diameter_source.direction, polyline_m=diameter_source.polyline_m, radii_m=diameter_source.radii_m,

@@ -33,7 +33,7 @@ from real2sim.pruning import PruningRules, prune
 from real2sim.qsm import read_qsm
 from real2sim.reference_traits import reference_branch_traits
 from real2sim.trait_metrics import ErrorSummary, cut_score, error_summary
-from real2sim.traits import BranchTraits, TraitOptions, fill_unmeasured, measure_branch
+from real2sim.traits import BranchTraits, TraitOptions, diameter_from_fallback, fill_unmeasured, measure_branch
 
 BUDGET_FOLDER = Path(__file__).parent / "configs" / "report"
 DEFAULT_OUT = Path("reports") / "quickstart"
@@ -294,9 +294,21 @@ def scan_first_measurements(row: Row, scan: list[Measurement], completed: list[M
     for from_scan in scan:
         from_completion = by_view[(from_scan.branch.sample_id, from_scan.view)]
         traits = fill_unmeasured(from_scan.traits, from_completion.traits, "scan", "completion")
-        source = from_scan if from_scan.traits.diameter_mm is not None or traits.diameter_mm is None else from_completion
+        source = from_completion if diameter_from_fallback(from_scan.traits, from_completion.traits) else from_scan
         measurements.append(Measurement(row.name, from_scan.branch, from_scan.view, traits, source.cd_l1_x1000,
                                         source.cloud_m))
+    return measurements
+
+
+def measure_rows(rows, branches: list[TestBranch], views: int, onnx_paths: dict, options: TraitOptions, threads: int,
+                 workers: int = 1) -> dict[str, list[Measurement]]:
+    """Each row's measurements by name, in order; scan-first rows are derived from BASELINE and their model row."""
+    measurements = {}
+    for row in rows:
+        measurements[row.name] = (
+            scan_first_measurements(row, measurements[BASELINE.name], measurements[row.completes])
+            if row.cloud == "scan-first" else
+            measure_row(row, branches, views, onnx_paths.get(row.name), options, threads, workers))
     return measurements
 
 
@@ -462,12 +474,7 @@ def run_report(config: ReportConfig, out: Path, fb_data: Path | None = None, nb_
     branches = test_branches(data["fb"], config.traits)
     views = len(branches[0].partial_paths)
     truth = true_decisions(branches, config.pruning)
-    measurements = {}
-    for row in ROWS:  # the scan-first rows come after the baseline and the model rows they combine
-        measurements[row.name] = (
-            scan_first_measurements(row, measurements[BASELINE.name], measurements[row.completes])
-            if row.cloud == "scan-first" else
-            measure_row(row, branches, views, models.get(row.name), config.traits, threads, config.data.workers))
+    measurements = measure_rows(ROWS, branches, views, models, config.traits, threads, config.data.workers)
     scores = [score_row(row, measurements[row.name], truth, views, config.pruning) for row in ROWS]
     decisions = {row.name: row_decisions(measurements[row.name], views, config.pruning) for row in ROWS}
 

@@ -163,7 +163,7 @@ def validate(run: Run, loader: DataLoader) -> float:
 
 def _all_reduce_mean(values: dict[str, float], device: torch.device) -> dict[str, float]:
     """The mean over ranks of each logged value (each rank saw its own part of the batch)."""
-    if not (torch.distributed.is_available() and torch.distributed.is_initialized()) or not values:
+    if not _distributed_is_on() or not values:
         return values
     keys = sorted(values)
     stacked = torch.tensor([values[k] for k in keys], device=device, dtype=torch.float64)
@@ -176,7 +176,7 @@ def _to_device(batch: dict, device: torch.device) -> dict:
 
 
 def _all_reduce_sum(total: float, count: int, device: torch.device) -> tuple[float, int]:
-    if not (torch.distributed.is_available() and torch.distributed.is_initialized()):
+    if not _distributed_is_on():
         return total, count
     values = torch.tensor([total, float(count)], device=device, dtype=torch.float64)
     torch.distributed.all_reduce(values)
@@ -332,7 +332,7 @@ def train(config: TrainingConfig, data: Path, out: Path, stage: int = 1, init: P
             save_checkpoint(run, out / "last.pt")
             logger.write(epoch, stage, config.train.lr * factor, totals, val, _now() - start)
     logger.close()
-    if torch.distributed.is_available() and torch.distributed.is_initialized():
+    if _distributed_is_on():
         # Every rank leaves together: a rank that tore its process group down while rank 0 was still
         # writing the last checkpoint was seen to abort inside gloo (SIGABRT, a CI run of the DDP test).
         torch.distributed.barrier()
@@ -403,6 +403,10 @@ def _upgrade_log_header(path: Path, header: str) -> None:
         atomic_write_bytes(path, (header + rest).encode())
 
 
+def _distributed_is_on() -> bool:
+    return torch.distributed.is_available() and torch.distributed.is_initialized()
+
+
 def _distributed_setup() -> tuple[int, int, int]:
     """(world size, rank, local rank); initialises the process group under torchrun."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -460,7 +464,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {error}", file=sys.stderr)
         return 1
     finally:
-        if torch.distributed.is_available() and torch.distributed.is_initialized():
+        if _distributed_is_on():
             torch.distributed.destroy_process_group()
     return 0
 
