@@ -497,10 +497,12 @@ def _coarse_skeleton(points: np.ndarray, base_hint: np.ndarray | None, options: 
 
 
 def _resample(points: np.ndarray, spacing_m: float) -> np.ndarray:
-    """A polyline (n, 3) resampled every spacing_m from its first point (the last sample is the end)."""
+    """A polyline (n, 3) resampled every spacing_m from its first point (the last sample is the end; n >= 2)."""
     s = arc_length_m(points)
     arc = np.arange(0.0, s[-1], spacing_m)
-    arc = np.append(arc, s[-1]) if s[-1] - arc[-1] > spacing_m * 0.25 else np.append(arc[:-1], s[-1])
+    # A last gap under a quarter spacing merges into the end, unless that would leave the start alone.
+    keep_last = s[-1] - arc[-1] > spacing_m * 0.25 or len(arc) == 1
+    arc = np.append(arc, s[-1]) if keep_last else np.append(arc[:-1], s[-1])
     return interpolate_at_arc(points, points, arc)
 
 

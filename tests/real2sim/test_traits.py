@@ -181,6 +181,17 @@ def test_trunk_centres_listed_top_down_give_the_same_angle(angle, tilt):
         assert abs(bug - angle) > 3.0
 
 
+def test_a_given_skeleton_shorter_than_a_quarter_spacing_is_measured_not_a_crash():
+    # An untrained model's skeleton can collapse to a millimetre; the slices still see the branch.
+    sc = scene(angle_deg=50.0)
+    stub = sc["skeleton"][:1] + np.outer([0.0, 0.001], sc["direction"])
+    assert arc_length_m(stub)[-1] < TraitOptions().spacing_m / 4
+    traits = measure_branch(sc["cloud"], skeleton_centres_m=stub, trunk_axis_m=sc["trunk_axis"],
+                            junction_m=sc["junction"])
+    _no_nan(traits)
+    assert "given (2 centres)" in traits.method["skeleton"]
+
+
 def test_radii_above_half_the_trunk_radius_are_rejected():
     sc = scene(angle_deg=90.0, r0=0.025, taper=0.0, trunk_r=0.04)  # 25 mm > 20 mm = half the trunk radius
     traits = measure_branch(sc["cloud"], trunk_axis_m=sc["trunk_axis"], trunk_radii_m=sc["trunk_radii"])
