@@ -10,11 +10,11 @@ import numpy as np
 from bpy.props import StringProperty
 from bpy_extras.io_utils import ExportHelper
 
+from real2sim.traits import TRAITS
+
 from .long_jobs import JobError, SteppedOperator
 from .properties import config_from, settings_of
 from .selection import selected_clouds
-
-TRAITS = ("diameter_mm", "crotch_angle_deg", "length_cm", "height_cm")
 
 
 def branch_inputs(obj: bpy.types.Object, scene: bpy.types.Scene) -> dict:
@@ -37,6 +37,25 @@ def branch_inputs(obj: bpy.types.Object, scene: bpy.types.Scene) -> dict:
     if "real2sim_junction_m" in obj:
         inputs["junction_m"] = np.array(obj["real2sim_junction_m"], dtype=np.float64)
     return inputs
+
+
+def scan_of(obj: bpy.types.Object) -> bpy.types.Object | None:
+    """The scanned cloud a completed cloud was made from, while it is still in the file; else None."""
+    source = bpy.data.objects.get(obj.get("real2sim_source_object", ""))
+    return source if source is not None and source.type == "MESH" else None
+
+
+def measure_object(obj: bpy.types.Object, scene: bpy.types.Scene, options, scan_first: bool):
+    """BranchTraits of a branch cloud; scan first: a completion's scan, the completion filling what the scan cannot."""
+    from real2sim.traits import fill_unmeasured, measure_branch
+
+    scan = scan_of(obj) if scan_first else None
+    if scan is None:
+        return measure_branch(**branch_inputs(obj, scene), options=options)
+    scan_traits = measure_branch(**branch_inputs(scan, scene), options=options)
+    if not scan_traits.unmeasured():
+        return scan_traits
+    return fill_unmeasured(scan_traits, measure_branch(**branch_inputs(obj, scene), options=options))
 
 
 def row_ids(obj: bpy.types.Object) -> tuple[str, str]:
@@ -63,7 +82,7 @@ class REAL2SIM_OT_compute_traits(SteppedOperator, bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     def steps(self, context):
-        from real2sim.traits import TraitOptions, measure_branch
+        from real2sim.traits import TraitOptions
 
         settings, scene = settings_of(context), context.scene
         clouds = selected_clouds(context)
@@ -73,7 +92,7 @@ class REAL2SIM_OT_compute_traits(SteppedOperator, bpy.types.Operator):
             raise JobError(f"trait options: {error}") from None
         settings.trait_rows.clear()
         for index, obj in enumerate(clouds):
-            traits = measure_branch(**branch_inputs(obj, scene), options=options)
+            traits = measure_object(obj, scene, options, settings.traits_scan_first)
             row = settings.trait_rows.add()
             row.tree_id, row.branch_id = row_ids(obj)
             row.object_name = obj.name

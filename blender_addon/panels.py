@@ -6,9 +6,9 @@ import dataclasses
 
 import bpy
 
-from .properties import TRAIT_FIELDS, settings_of
+from real2sim.traits import TRAITS
 
-TRAITS = ("diameter_mm", "crotch_angle_deg", "length_cm", "height_cm")
+from .properties import TRAIT_FIELDS, settings_of
 
 
 def _field_names(cls, exclude=()) -> list[str]:
@@ -131,6 +131,7 @@ class REAL2SIM_PT_traits(_Real2SimPanel, bpy.types.Panel):
     def draw(self, context):
         layout, settings = self.layout, settings_of(context)
         _props(layout, settings, "traits_", TRAIT_FIELDS)
+        layout.prop(settings, "traits_scan_first")
         layout.operator("real2sim.compute_traits", icon="DRIVER_DISTANCE")
         layout.template_list("REAL2SIM_UL_traits", "", settings, "trait_rows", settings, "trait_index", rows=5)
         if 0 <= settings.trait_index < len(settings.trait_rows):

@@ -163,6 +163,10 @@ def _settings_class() -> type:
         "model_path": StringProperty(name="ONNX model", subtype="FILE_PATH"),
         # Traits and pruning
         **dataclass_properties(TraitOptions, "traits_", only=TRAIT_FIELDS),
+        "traits_scan_first": BoolProperty(
+            name="Scan first", default=False,
+            description="for a completed cloud: measure its scan, and take from the completion only the traits "
+                        "the scan cannot measure (the notes say which)"),
         "trait_rows": CollectionProperty(type=Real2SimTraitRow),
         "trait_index": IntProperty(name="Branch", default=0),
         "traits_csv": StringProperty(name="CSV", subtype="FILE_PATH"),

@@ -129,11 +129,18 @@ class BranchTraits:
     polyline_m: np.ndarray | None = None  # (K, 3) smoothed skeleton from the junction to the tip
     radii_m: np.ndarray | None = None  # (K,) smoothed radius per polyline sample, NaN where not measured
     diameter_arc_m: float | None = None  # arc from the junction at the middle of the diameter samples
+    filled_from: dict[str, str] = field(default_factory=dict)  # trait -> the cloud it came from (fill_unmeasured)
+
+    def unmeasured(self) -> list[str]:
+        """The names of the traits that could not be measured."""
+        return [name for name in TRAITS if getattr(self, name) is None]
 
     def row(self) -> dict:
-        """The four traits (None where unmeasured) and a notes string of the reasons."""
+        """The four traits (None where unmeasured) and notes: the reasons, then where each filled trait came from."""
         out = {name: getattr(self, name) for name in TRAITS}
-        out["notes"] = "; ".join(f"{k}: {v}" for k, v in self.reasons.items())
+        notes = [f"{k}: {v}" for k, v in self.reasons.items()]
+        notes += [f"{k}: {self.method[k]}" for k in self.filled_from]
+        out["notes"] = "; ".join(notes)
         return out
 
 
@@ -794,8 +801,9 @@ def fill_unmeasured(primary: BranchTraits, fallback: BranchTraits, primary_name:
 
     For a scan and its completion: the scan is trusted where it measures, the completion fills in
     where it cannot. ``method[trait]`` names the source of each filled trait and why primary had
-    none; a trait neither measures keeps both reasons. The geometry (junction, direction, polyline,
-    radii) comes with the diameter: from fallback when its diameter was used, else from primary.
+    none (``filled_from`` lists them); a trait neither measures keeps both reasons. The geometry
+    (junction, direction, polyline, radii) comes with the diameter: from fallback when its diameter
+    was used, else from primary.
     """
     diameter_source = fallback if diameter_from_fallback(primary, fallback) else primary
     merged = BranchTraits(
@@ -807,6 +815,7 @@ def fill_unmeasured(primary: BranchTraits, fallback: BranchTraits, primary_name:
         if value is None and getattr(fallback, name) is not None:
             value = getattr(fallback, name)
             merged.method[name] = f"from {fallback_name} ({primary_name}: {primary.reasons.get(name, 'not measured')})"
+            merged.filled_from[name] = fallback_name
         elif value is None:
             sources = ((primary_name, primary), (fallback_name, fallback))
             reasons = [f"{source}: {traits.reasons[name]}" for source, traits in sources if name in traits.reasons]
@@ -937,10 +946,42 @@ def _trunk_from_args(args) -> TrunkAxis | None:
     return None
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Measure each cloud and write one CSV row per cloud; returns 0, or 1 on a bad argument or file."""
+def _branch_points(path: Path, branch_id: str, tree_json: Path | None,
+                   origins: dict[str, np.ndarray]) -> np.ndarray | str:
+    """A branch cloud in the trunk's frame (shifted by its tree.json origin when given), or why it cannot be read."""
     from .io_points import PointCloudFormatError, read_points
 
+    try:
+        points = read_points(path)
+    except (OSError, PointCloudFormatError) as exc:
+        return f"unreadable: {exc}"
+    if tree_json is None:
+        return points
+    if branch_id not in origins:
+        return f"branch {branch_id} not in {tree_json}"
+    return points + origins[branch_id]
+
+
+def _measure_cli_branch(path: Path, completed: Path | None, branch_id: str, args, origins, trunk_axis,
+                        options: TraitOptions) -> dict:
+    """One CSV row's traits and notes: the scan's, with its completion's where the scan cannot measure."""
+    junction = origins.get(branch_id)
+    scan = _branch_points(path, branch_id, args.tree_json, origins)
+    if isinstance(scan, str):
+        return {"notes": scan}
+    traits = measure_branch(scan, trunk_axis_m=trunk_axis, junction_m=junction, options=options)
+    if completed is not None and traits.unmeasured():
+        completion = _branch_points(completed, branch_id, args.tree_json, origins)
+        if isinstance(completion, str):
+            traits.reasons = {k: f"{v}; completion: {completion}" for k, v in traits.reasons.items()}
+        else:
+            traits = fill_unmeasured(traits, measure_branch(completion, trunk_axis_m=trunk_axis, junction_m=junction,
+                                                            options=options))
+    return traits.row()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Measure each cloud and write one CSV row per cloud; returns 0, or 1 on a bad argument or file."""
     parser = argparse.ArgumentParser(prog="python -m real2sim.traits", description=__doc__.split("\n")[0])
     parser.add_argument("clouds", nargs="+", type=Path, help="branch point clouds (.pcd/.ply/.las/.xyz), metres, z up")
     trunk = parser.add_mutually_exclusive_group()
@@ -948,10 +989,15 @@ def main(argv: list[str] | None = None) -> int:
     trunk.add_argument("--trunk-spheres", type=Path, help="a QSM file whose trunk axis (centres, radii) is used")
     parser.add_argument("--tree-json", type=Path, help="tree.json: shift each branch-local cloud by its branch's origin_m")
     parser.add_argument("--ids", help="comma-separated tree_id:branch_id per cloud (default: from the file names)")
+    parser.add_argument("--completed", nargs="+", type=Path,
+                        help="scan first: each cloud's completion, in the same order and frame; a trait the scan "
+                             "cannot measure is taken from its completion (the notes say which)")
     parser.add_argument("--out", type=Path, required=True, help="CSV to write")
     parser.add_argument("--diameter-method", choices=DIAMETER_METHODS, default=TraitOptions.diameter_method)
     args = parser.parse_args(argv)
     try:
+        if args.completed is not None and len(args.completed) != len(args.clouds):
+            raise ValueError(f"--completed names {len(args.completed)} clouds but {len(args.clouds)} scans were given")
         ids = _parse_ids(args.ids, len(args.clouds)) if args.ids else [ids_from_path(p) for p in args.clouds]
         trunk_axis = _trunk_from_args(args)
         origins = _origins(args.tree_json)
@@ -959,22 +1005,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     options = TraitOptions(diameter_method=args.diameter_method)
-    rows = []
-    for path, (tree_id, branch_id) in zip(args.clouds, ids):
-        try:
-            pts = read_points(path)
-        except (OSError, PointCloudFormatError) as exc:
-            rows.append({"tree_id": tree_id, "branch_id": branch_id, "notes": f"unreadable: {exc}"})
-            continue
-        if args.tree_json is not None:
-            if branch_id not in origins:
-                rows.append({"tree_id": tree_id, "branch_id": branch_id,
-                             "notes": f"branch {branch_id} not in {args.tree_json}"})
-                continue
-            pts = pts + origins[branch_id]
-        junction = origins.get(branch_id) if args.tree_json is not None else None
-        traits = measure_branch(pts, trunk_axis_m=trunk_axis, junction_m=junction, options=options)
-        rows.append({"tree_id": tree_id, "branch_id": branch_id, **traits.row()})
+    completed = args.completed or [None] * len(args.clouds)
+    rows = [{"tree_id": tree_id, "branch_id": branch_id,
+             **_measure_cli_branch(path, completion, branch_id, args, origins, trunk_axis, options)}
+            for path, completion, (tree_id, branch_id) in zip(args.clouds, completed, ids)]
     write_traits_csv(args.out, rows)
     print(f"{len(rows)} rows -> {args.out}")
     return 0

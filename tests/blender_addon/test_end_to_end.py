@@ -202,6 +202,56 @@ def test_complete_makes_completed_points_and_a_skeleton_curve_with_the_predicted
         np.testing.assert_allclose(inputs["junction_m"], obj["real2sim_junction_m"])
 
 
+def test_scan_first_measures_the_scan_and_takes_from_the_completion_only_its_gaps(loop):
+    from blender_addon.operators_traits import branch_inputs
+    from headless.point_cloud_objects import point_cloud_object, points_world
+    from real2sim.traits import TRAITS, TraitOptions, fill_unmeasured, measure_branch
+
+    completed = sorted((o for o in bpy.data.objects if o.get("real2sim_kind") == "completed"), key=lambda o: o.name)
+    if not completed:
+        pytest.skip("needs the completed clouds of the previous test")
+    settings, scene = bpy.context.scene.real2sim, bpy.context.scene
+    whole, gappy = completed[0], completed[1]
+    scan = bpy.data.objects[whole["real2sim_source_object"]]
+    # A scan too sparse to measure anything, with the same labels: everything comes from its completion.
+    sparse = point_cloud_object("sparse_scan", points_world(scan)[:3], scene.collection)
+    for key in ("real2sim_tree_id", "real2sim_tree_object", "real2sim_branch_id", "real2sim_junction_m"):
+        sparse[key] = scan[key]
+    gappy["real2sim_source_object"] = sparse.name
+    try:
+        settings.traits_scan_first = True
+        select(completed)
+        assert bpy.ops.real2sim.compute_traits() == {"FINISHED"}
+        rows = {row.object_name: row for row in settings.trait_rows}
+        scan_traits = measure_branch(**branch_inputs(scan, scene), options=TraitOptions())
+        assert not scan_traits.unmeasured()  # the biggest branch's scan measures all: its completion is not used
+        for name in TRAITS:
+            assert getattr(rows[whole.name], name) == pytest.approx(getattr(scan_traits, name), rel=1e-6)
+        own = measure_branch(**branch_inputs(gappy, scene), options=TraitOptions())
+        expected = fill_unmeasured(measure_branch(**branch_inputs(sparse, scene), options=TraitOptions()), own)
+        assert expected.filled_from and rows[gappy.name].notes == expected.row()["notes"]
+        assert "from completion (scan: only 3 points" in rows[gappy.name].notes
+        assert rows[gappy.name].measured.split(",") == [n for n in TRAITS if getattr(own, n) is not None]
+        for name in rows[gappy.name].measured.split(","):
+            assert getattr(rows[gappy.name], name) == pytest.approx(getattr(own, name), rel=1e-6)
+        # Off, or with the scan deleted: the completion's own traits.
+        settings.traits_scan_first = False
+        select([whole])
+        assert bpy.ops.real2sim.compute_traits() == {"FINISHED"}
+        own_whole = measure_branch(**branch_inputs(whole, scene), options=TraitOptions()).row()
+        assert settings.trait_rows[0].notes == own_whole["notes"]
+        settings.traits_scan_first = True
+        bpy.data.objects.remove(sparse)
+        select([gappy])
+        assert bpy.ops.real2sim.compute_traits() == {"FINISHED"}
+        assert settings.trait_rows[0].notes == own.row()["notes"]
+    finally:
+        gappy["real2sim_source_object"] = gappy.name.removesuffix("_completed")
+        settings.property_unset("traits_scan_first")
+        if "sparse_scan" in bpy.data.objects:
+            bpy.data.objects.remove(bpy.data.objects["sparse_scan"])
+
+
 def test_traits_table_is_measure_branch_on_each_cloud_and_exports_as_csv(loop):
     from blender_addon.operators_traits import branch_inputs
     from real2sim.build_plan import plan_tree

@@ -262,6 +262,34 @@ def test_cli_writes_the_csv(tmp_path):
     assert (rows[0]["tree_id"], rows[0]["branch_id"]) == ("a", "9") and "no trunk" in rows[0]["notes"]
 
 
+def test_cli_scan_first_takes_from_the_completion_only_what_the_scan_cannot_measure(tmp_path, capsys):
+    sc = scene(angle_deg=60.0)
+    write_pcd(tmp_path / "trunk.pcd", sc["trunk"])
+    write_pcd(tmp_path / "tree_007_b003.pcd", sc["cloud"])  # a scan that measures everything
+    write_pcd(tmp_path / "tree_007_b004.pcd", sc["cloud"][:3])  # a scan that measures nothing
+    write_pcd(tmp_path / "b004_completed.pcd", sc["cloud"])
+    write_pcd(tmp_path / "b003_completed.pcd", sc["cloud"][:3] + 0.2)  # never used: the scan measures all
+    out = tmp_path / "traits.csv"
+    scans = [str(tmp_path / "tree_007_b003.pcd"), str(tmp_path / "tree_007_b004.pcd")]
+    completions = [str(tmp_path / "b003_completed.pcd"), str(tmp_path / "b004_completed.pcd")]
+    assert main([*scans, "--trunk", str(tmp_path / "trunk.pcd"), "--out", str(out), "--completed", *completions]) == 0
+    full, filled = list(csv.DictReader(out.open()))
+    assert (full["branch_id"], filled["branch_id"]) == ("3", "4")  # ids from the scans, not the completions
+    alone = measure_branch(sc["cloud"], trunk_points_m=sc["trunk"]).row()
+    for name in TRAITS:
+        assert float(full[name]) == pytest.approx(alone[name], abs=1e-3)
+        assert float(filled[name]) == pytest.approx(alone[name], abs=1e-3)
+    assert full["notes"] == ""
+    for name in TRAITS:
+        assert f"{name}: from completion (scan: only 3 points" in filled["notes"]
+    # A completion that cannot be read leaves the scan's gaps, and says why.
+    assert main([scans[1], "--completed", str(tmp_path / "missing.pcd"), "--out", str(out)]) == 0
+    (row,) = list(csv.DictReader(out.open()))
+    assert row["diameter_mm"] == "" and "only 3 points" in row["notes"] and "completion: unreadable" in row["notes"]
+    assert main([*scans, "--completed", completions[0], "--out", str(out)]) == 1
+    assert "--completed names 1 clouds but 2 scans" in capsys.readouterr().err
+
+
 # --------------------------------------------------------------------------- the generated dataset
 
 def test_generated_dataset_base_diameters(capsys):
@@ -310,6 +338,9 @@ def test_fill_unmeasured_trusts_the_primary_and_fills_only_its_gaps():
     assert merged.crotch_angle_deg == 55.0 and merged.height_cm == 120.0
     # Unmeasured by the scan: the completion's value, and the method says where it came from and why.
     assert merged.diameter_mm == 14.0 and merged.method["diameter_mm"] == "from completion (scan: arc too short)"
+    assert merged.filled_from == {"diameter_mm": "completion"}
+    assert merged.row()["notes"] == "length_cm: scan: no tip; completion: too sparse; " \
+                                    "diameter_mm: from completion (scan: arc too short)"
     assert merged.polyline_m is completion.polyline_m  # geometry follows the diameter's source
     # Measured by neither: still None, with both reasons, never a silent gap.
     assert merged.length_cm is None
