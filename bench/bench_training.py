@@ -2,8 +2,9 @@
 
 Each size runs in its own child process (so peak memory is its own): a synthetic batch of the
 dataset's shapes (partial at the config's input size, complete 16384, skeleton 100), the
-configured variant (joint-gsv: discriminator, every loss), stage 2, one warm-up step, then
-timed steps. The baseline in the same run is the forward pass alone, so the ratio shows what
+configured variant (joint-gsv: discriminator, every loss), stage 2, at the first epoch where
+every loss term is on (the adversarial and variance terms start late in `small`), one warm-up
+step, then timed steps. The baseline in the same run is the forward pass alone, so the ratio shows what
 the losses, the discriminator and the backward pass cost.
 
     python bench/bench_training.py [--sizes tiny small paper] [--batch 2] [--steps 3]
@@ -45,11 +46,12 @@ def measure(size: str, batch: int, steps: int) -> dict:
     config = load_config(size)
     run = build_run(config, 2, torch.device("cuda" if torch.cuda.is_available() else "cpu"))
     sample = synthetic_batch(config, batch, run.device)
+    epoch = max(config.loss.gan_from_epoch, config.loss.variance_from_epoch)
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    train_step(run, sample, epoch=0)
+    terms = train_step(run, sample, epoch=epoch)
     start = time.perf_counter()
     for _ in range(steps):
-        train_step(run, sample, epoch=0)
+        train_step(run, sample, epoch=epoch)
     step_s = (time.perf_counter() - start) / steps
     run.model.eval()
     with torch.no_grad():
@@ -60,7 +62,7 @@ def measure(size: str, batch: int, steps: int) -> dict:
     peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     return {"size": size, "batch": batch, "train_samples_per_s": batch / step_s, "forward_samples_per_s": batch / forward_s,
             "ratio": forward_s / step_s, "peak_rss_mib": peak_mib, "rss_before_mib": before / 1024,
-            "device": str(run.device), "threads": torch.get_num_threads()}
+            "device": str(run.device), "threads": torch.get_num_threads(), "epoch": epoch, "terms": sorted(terms)}
 
 
 def main() -> None:
@@ -75,12 +77,15 @@ def main() -> None:
         return
     print("| size | device | batch | train samples/s | forward-only samples/s | train/forward time | peak RSS (MiB) |")
     print("|---|---|---|---|---|---|---|")
+    timed_terms = []
     for size in args.sizes:
         out = subprocess.run([sys.executable, __file__, "--child", size, "--batch", str(args.batch), "--steps",
                               str(args.steps)], capture_output=True, text=True, check=True).stdout
         r = json.loads(out.strip().splitlines()[-1])
         print(f"| {size} | {r['device']} ({r['threads']} threads) | {r['batch']} | {r['train_samples_per_s']:.3f} | "
               f"{r['forward_samples_per_s']:.3f} | {1 / r['ratio']:.1f}x | {r['peak_rss_mib']:.0f} |")
+        timed_terms.append(f"{size} at epoch {r['epoch']}: {', '.join(r['terms'])}")
+    print("\nloss terms timed: " + "; ".join(timed_terms))
 
 
 if __name__ == "__main__":
