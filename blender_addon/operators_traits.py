@@ -47,15 +47,13 @@ def scan_of(obj: bpy.types.Object) -> bpy.types.Object | None:
 
 def measure_object(obj: bpy.types.Object, scene: bpy.types.Scene, options, scan_first: bool):
     """BranchTraits of a branch cloud; scan first: a completion's scan, the completion filling what the scan cannot."""
-    from real2sim.traits import fill_unmeasured, measure_branch
+    from real2sim import traits
+
+    def measure(cloud: bpy.types.Object):
+        return traits.measure_branch(**branch_inputs(cloud, scene), options=options)
 
     scan = scan_of(obj) if scan_first else None
-    if scan is None:
-        return measure_branch(**branch_inputs(obj, scene), options=options)
-    scan_traits = measure_branch(**branch_inputs(scan, scene), options=options)
-    if not scan_traits.unmeasured():
-        return scan_traits
-    return fill_unmeasured(scan_traits, measure_branch(**branch_inputs(obj, scene), options=options))
+    return measure(obj) if scan is None else traits.scan_first(measure(scan), lambda: measure(obj))
 
 
 def row_ids(obj: bpy.types.Object) -> tuple[str, str]:

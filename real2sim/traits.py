@@ -824,6 +824,14 @@ def fill_unmeasured(primary: BranchTraits, fallback: BranchTraits, primary_name:
     return merged
 
 
+def scan_first(scan: BranchTraits, measure_completion) -> BranchTraits:
+    """The scan's traits if it measures all four, else fill_unmeasured(scan, measure_completion()).
+
+    measure_completion () -> BranchTraits is called only when the scan leaves a gap.
+    """
+    return scan if not scan.unmeasured() else fill_unmeasured(scan, measure_completion())
+
+
 def _end_along(points: np.ndarray, start: np.ndarray, direction: np.ndarray, reach_m: float) -> np.ndarray:
     """The farthest point's projection beyond start (3,) along unit direction, among points within reach of that ray."""
     rel = points - start
@@ -970,14 +978,16 @@ def _measure_cli_branch(path: Path, completed: Path | None, branch_id: str, args
     if isinstance(scan, str):
         return {"notes": scan}
     traits = measure_branch(scan, trunk_axis_m=trunk_axis, junction_m=junction, options=options)
-    if completed is not None and traits.unmeasured():
-        completion = _branch_points(completed, branch_id, args.tree_json, origins)
-        if isinstance(completion, str):
-            traits.reasons = {k: f"{v}; completion: {completion}" for k, v in traits.reasons.items()}
-        else:
-            traits = fill_unmeasured(traits, measure_branch(completion, trunk_axis_m=trunk_axis, junction_m=junction,
-                                                            options=options))
-    return traits.row()
+    if completed is None:
+        return traits.row()
+
+    def measure_completion() -> BranchTraits:
+        points = _branch_points(completed, branch_id, args.tree_json, origins)
+        if isinstance(points, str):
+            return _cannot(BranchTraits(), points)
+        return measure_branch(points, trunk_axis_m=trunk_axis, junction_m=junction, options=options)
+
+    return scan_first(traits, measure_completion).row()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -33,7 +33,7 @@ from real2sim.pruning import PruningRules, prune
 from real2sim.qsm import read_qsm
 from real2sim.reference_traits import reference_branch_traits
 from real2sim.trait_metrics import ErrorSummary, cut_score, error_summary
-from real2sim.traits import BranchTraits, TraitOptions, diameter_from_fallback, fill_unmeasured, measure_branch
+from real2sim.traits import BranchTraits, TraitOptions, diameter_from_fallback, measure_branch, scan_first
 
 BUDGET_FOLDER = Path(__file__).parent / "configs" / "report"
 DEFAULT_OUT = Path("reports") / "quickstart"
@@ -293,7 +293,7 @@ def scan_first_measurements(row: Row, scan: list[Measurement], completed: list[M
     measurements = []
     for from_scan in scan:
         from_completion = by_view[(from_scan.branch.sample_id, from_scan.view)]
-        traits = fill_unmeasured(from_scan.traits, from_completion.traits, "scan", "completion")
+        traits = scan_first(from_scan.traits, lambda: from_completion.traits)
         source = from_completion if diameter_from_fallback(from_scan.traits, from_completion.traits) else from_scan
         measurements.append(Measurement(row.name, from_scan.branch, from_scan.view, traits, source.cd_l1_x1000,
                                         source.cloud_m))
