@@ -17,13 +17,14 @@ from .properties import config_from, settings_of
 from .selection import selected_clouds
 
 
-def branch_inputs(obj: bpy.types.Object, scene: bpy.types.Scene) -> dict:
-    """measure_branch's keyword arguments for a branch cloud object: its skeleton, trunk and junction where known."""
+def branch_inputs(obj: bpy.types.Object, scene: bpy.types.Scene, predicted_skeleton: bool = False) -> dict:
+    """measure_branch's keyword arguments for a branch cloud object: its trunk and junction where known, and with
+    predicted_skeleton the skeleton curve of a completed cloud."""
     from headless.point_cloud_objects import curve_points_world, points_world
     from headless.tree_objects import is_tree, tree_structure
 
     inputs = {"points_m": points_world(obj)}
-    curve = bpy.data.objects.get(obj.get("real2sim_skeleton", ""))
+    curve = bpy.data.objects.get(obj.get("real2sim_skeleton", "")) if predicted_skeleton else None
     if curve is not None and curve.type == "CURVE":
         inputs["skeleton_centres_m"], inputs["skeleton_radii_m"] = curve_points_world(curve)
     tree = bpy.data.objects.get(obj.get("real2sim_tree_object", ""))
@@ -45,12 +46,13 @@ def scan_of(obj: bpy.types.Object) -> bpy.types.Object | None:
     return source if source is not None and source.type == "MESH" else None
 
 
-def measure_object(obj: bpy.types.Object, scene: bpy.types.Scene, options, scan_first: bool):
+def measure_object(obj: bpy.types.Object, scene: bpy.types.Scene, options, scan_first: bool,
+                   predicted_skeleton: bool = False):
     """BranchTraits of a branch cloud; scan first: a completion's scan, the completion filling what the scan cannot."""
     from real2sim import traits
 
     def measure(cloud: bpy.types.Object):
-        return traits.measure_branch(**branch_inputs(cloud, scene), options=options)
+        return traits.measure_branch(**branch_inputs(cloud, scene, predicted_skeleton), options=options)
 
     scan = scan_of(obj) if scan_first else None
     return measure(obj) if scan is None else traits.scan_first(measure(scan), lambda: measure(obj))
@@ -90,7 +92,7 @@ class REAL2SIM_OT_compute_traits(SteppedOperator, bpy.types.Operator):
             raise JobError(f"trait options: {error}") from None
         settings.trait_rows.clear()
         for index, obj in enumerate(clouds):
-            traits = measure_object(obj, scene, options, settings.traits_scan_first)
+            traits = measure_object(obj, scene, options, settings.traits_scan_first, settings.traits_predicted_skeleton)
             row = settings.trait_rows.add()
             row.tree_id, row.branch_id = row_ids(obj)
             row.object_name = obj.name

@@ -132,6 +132,7 @@ class REAL2SIM_PT_traits(_Real2SimPanel, bpy.types.Panel):
         layout, settings = self.layout, settings_of(context)
         _props(layout, settings, "traits_", TRAIT_FIELDS)
         layout.prop(settings, "traits_scan_first")
+        layout.prop(settings, "traits_predicted_skeleton")
         layout.operator("real2sim.compute_traits", icon="DRIVER_DISTANCE")
         layout.template_list("REAL2SIM_UL_traits", "", settings, "trait_rows", settings, "trait_index", rows=5)
         if 0 <= settings.trait_index < len(settings.trait_rows):

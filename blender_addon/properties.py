@@ -163,10 +163,15 @@ def _settings_class() -> type:
         "model_path": StringProperty(name="ONNX model", subtype="FILE_PATH"),
         # Traits and pruning
         **dataclass_properties(TraitOptions, "traits_", only=TRAIT_FIELDS),
+        # Both defaults are the better reading of a `small` model's completions (docs/traits.md).
         "traits_scan_first": BoolProperty(
-            name="Scan first", default=False,
+            name="Scan first", default=True,
             description="for a completed cloud: measure its scan, and take from the completion only the traits "
                         "the scan cannot measure (the notes say which)"),
+        "traits_predicted_skeleton": BoolProperty(
+            name="Predicted skeleton", default=False,
+            description="for a completed cloud: measure it along the model's predicted skeleton curve instead of "
+                        "a skeleton estimated from its points"),
         "trait_rows": CollectionProperty(type=Real2SimTraitRow),
         "trait_index": IntProperty(name="Branch", default=0),
         "traits_csv": StringProperty(name="CSV", subtype="FILE_PATH"),

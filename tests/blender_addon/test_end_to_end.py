@@ -196,8 +196,9 @@ def test_complete_makes_completed_points_and_a_skeleton_curve_with_the_predicted
         assert np.linalg.norm(centers[0] - junction) <= np.linalg.norm(centers[-1] - junction)
         assert arc_length_m(centers)[-1] <= arc_length_m(expected.skeleton)[-1] + 1e-9
         assert dense["real2sim_branch_id"] == obj["real2sim_branch_id"]
-        # the traits of a completed branch are measured along its predicted skeleton
-        inputs = branch_inputs(dense, bpy.context.scene)
+        # the predicted skeleton is measured along only when asked (at `small` it misleads: docs/traits.md)
+        assert "skeleton_centres_m" not in branch_inputs(dense, bpy.context.scene)
+        inputs = branch_inputs(dense, bpy.context.scene, predicted_skeleton=True)
         np.testing.assert_allclose(inputs["skeleton_centres_m"], ordered, atol=1e-5)
         np.testing.assert_allclose(inputs["junction_m"], obj["real2sim_junction_m"])
 
@@ -219,7 +220,9 @@ def test_scan_first_measures_the_scan_and_takes_from_the_completion_only_its_gap
         sparse[key] = scan[key]
     gappy["real2sim_source_object"] = sparse.name
     try:
-        settings.traits_scan_first = True
+        assert settings.traits_scan_first  # the default
+        # A tiny model's 512 points give no circles without its skeleton; along it they measure something.
+        settings.traits_predicted_skeleton = True
         select(completed)
         assert bpy.ops.real2sim.compute_traits() == {"FINISHED"}
         rows = {row.object_name: row for row in settings.trait_rows}
@@ -227,7 +230,7 @@ def test_scan_first_measures_the_scan_and_takes_from_the_completion_only_its_gap
         assert not scan_traits.unmeasured()  # the biggest branch's scan measures all: its completion is not used
         for name in TRAITS:
             assert getattr(rows[whole.name], name) == pytest.approx(getattr(scan_traits, name), rel=1e-6)
-        own = measure_branch(**branch_inputs(gappy, scene), options=TraitOptions())
+        own = measure_branch(**branch_inputs(gappy, scene, predicted_skeleton=True), options=TraitOptions())
         expected = fill_unmeasured(measure_branch(**branch_inputs(sparse, scene), options=TraitOptions()), own)
         assert expected.filled_from and rows[gappy.name].notes == expected.row()["notes"]
         assert "from completion (scan: only 3 points" in rows[gappy.name].notes
@@ -238,7 +241,7 @@ def test_scan_first_measures_the_scan_and_takes_from_the_completion_only_its_gap
         settings.traits_scan_first = False
         select([whole])
         assert bpy.ops.real2sim.compute_traits() == {"FINISHED"}
-        own_whole = measure_branch(**branch_inputs(whole, scene), options=TraitOptions()).row()
+        own_whole = measure_branch(**branch_inputs(whole, scene, predicted_skeleton=True), options=TraitOptions()).row()
         assert settings.trait_rows[0].notes == own_whole["notes"]
         settings.traits_scan_first = True
         bpy.data.objects.remove(sparse)
@@ -248,8 +251,42 @@ def test_scan_first_measures_the_scan_and_takes_from_the_completion_only_its_gap
     finally:
         gappy["real2sim_source_object"] = gappy.name.removesuffix("_completed")
         settings.property_unset("traits_scan_first")
+        settings.property_unset("traits_predicted_skeleton")
         if "sparse_scan" in bpy.data.objects:
             bpy.data.objects.remove(bpy.data.objects["sparse_scan"])
+
+
+def test_predicted_skeleton_setting_measures_a_completion_along_its_skeleton_curve(loop):
+    from blender_addon.operators_traits import branch_inputs
+    from real2sim.traits import TRAITS, TraitOptions, measure_branch
+
+    completed = sorted((o for o in bpy.data.objects if o.get("real2sim_kind") == "completed"), key=lambda o: o.name)
+    if not completed:
+        pytest.skip("needs the completed clouds of the completion test")
+    settings, scene = bpy.context.scene.real2sim, bpy.context.scene
+
+    def measure(obj, predicted_skeleton):
+        return measure_branch(**branch_inputs(obj, scene, predicted_skeleton), options=TraitOptions())
+
+    # A tiny model's completion of the biggest branch is too sparse to measure at all; take one that measures.
+    obj = next(o for o in completed if len(measure(o, True).unmeasured()) < len(TRAITS))
+    along, estimated = measure(obj, True), measure(obj, False)
+    assert along.method["skeleton"].startswith("given") and not estimated.method.get("skeleton", "").startswith("given")
+    assert along.row() != estimated.row()
+    try:
+        settings.traits_scan_first = False
+        select([obj])
+        for on, expected in ((True, along), (False, estimated)):
+            settings.traits_predicted_skeleton = on
+            assert bpy.ops.real2sim.compute_traits() == {"FINISHED"}
+            row = settings.trait_rows[0]
+            measured = [name for name in row.measured.split(",") if name]
+            assert measured == [n for n in TRAITS if getattr(expected, n) is not None]
+            for name in measured:
+                assert getattr(row, name) == pytest.approx(getattr(expected, name), rel=1e-6)
+    finally:
+        settings.property_unset("traits_scan_first")
+        settings.property_unset("traits_predicted_skeleton")
 
 
 def test_traits_table_is_measure_branch_on_each_cloud_and_exports_as_csv(loop):
