@@ -47,8 +47,9 @@ def scan_of(obj: bpy.types.Object) -> bpy.types.Object | None:
 
 
 def measure_object(obj: bpy.types.Object, scene: bpy.types.Scene, options, scan_first: bool,
-                   predicted_skeleton: bool = False):
-    """BranchTraits of a branch cloud; scan first: a completion's scan, the completion filling what the scan cannot."""
+                   predicted_skeleton: bool):
+    """BranchTraits of a branch cloud; scan first: a completion's scan, the completion filling what the scan cannot;
+    predicted_skeleton: a completed cloud measured along its skeleton curve."""
     from real2sim import traits
 
     def measure(cloud: bpy.types.Object):
