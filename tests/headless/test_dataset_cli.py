@@ -18,6 +18,9 @@ pytest.importorskip("embreex")
 
 from real2sim.dataset import check_dataset  # noqa: E402
 from real2sim.io_points import read_point_attributes, read_points  # noqa: E402
+from real2sim.polyline import arc_length_m  # noqa: E402
+from real2sim.qsm import read_qsm  # noqa: E402
+from real2sim.traits import measure_branch  # noqa: E402
 
 pytestmark = pytest.mark.blender
 SCRIPT = Path(__file__).resolve().parents[2] / "headless" / "generate.py"
@@ -76,6 +79,31 @@ def test_partial_views_are_the_branch_seen_by_the_scanner(orchard):
             assert np.median(gap) < 0.006 and np.percentile(gap, 95) < 0.03
             assert (fields["branch_id"] >= branch_id).any()
             assert set(np.unique(fields["station_id"]).tolist()) <= set(range(3))
+
+
+def test_complete_clouds_measure_the_builders_base_diameter(orchard):
+    """Each tree's first branches: the characterizer on the ground-truth cloud against the diameter the tree was built with."""
+    errors_mm, local_errors_mm = [], []
+    for folder in sorted((orchard / "trees").iterdir()):
+        record = json.loads((folder / "tree.json").read_text())
+        trunk = read_qsm(folder / "skeletal_spheres.csv")[0].trunk
+        for branch in record["branches"][:5]:
+            origin = np.asarray(branch["origin_m"])
+            branch_folder = folder / "branches" / str(branch["branch_id"])
+            skeleton = np.load(branch_folder / "skeleton.npz")
+            traits = measure_branch(read_points(branch_folder / "complete.pcd"), trunk_axis_m=trunk.centers_m - origin,
+                                    trunk_radii_m=trunk.radii_m, junction_m=np.zeros(3))
+            assert traits.diameter_mm is not None, (folder.name, branch["branch_id"], traits.reasons)
+            errors_mm.append(traits.diameter_mm - 2000 * branch["base_radius_m"])
+            arc_m = arc_length_m(skeleton["centers"].astype(np.float64))
+            true_diameter_mm = 2000 * np.interp(traits.diameter_arc_m, arc_m, skeleton["radii"])
+            local_errors_mm.append(traits.diameter_mm - true_diameter_mm)
+    errors_mm, local_errors_mm = np.abs(errors_mm), np.abs(local_errors_mm)
+    assert len(errors_mm) >= 9
+    # The base diameter is the builder's at the junction; the characterizer measures a little way out, past the
+    # collar, so it is compared loosely there and tightly against the true radius at the arc it measured.
+    assert (errors_mm < 3.0).mean() >= 0.75
+    assert local_errors_mm.mean() < 0.5
 
 
 def test_the_same_seed_gives_byte_identical_datasets_with_two_workers(orchard, tmp_path):

@@ -1,17 +1,15 @@
-"""Tests for real2sim.traits: AppleQSM's traits on synthetic tapered branches on a trunk, and on a generated dataset."""
+"""Tests for real2sim.traits: AppleQSM's traits on synthetic tapered branches on a trunk (the generated
+dataset's ground truth is measured in tests/headless/test_dataset_cli.py)."""
 
 from __future__ import annotations
 
 import csv
-import json
 import math
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from real2sim.io_points import read_points, write_pcd
+from real2sim.io_points import write_pcd
 from real2sim.polyline import arc_length_m
 from real2sim.traits import (
     TraitOptions,
@@ -23,7 +21,6 @@ from real2sim.traits import (
     whittaker_smooth,
 )
 
-DATASET = Path(os.environ.get("REAL2SIM_TRAITS_DATASET", "/tmp/ds_traits/ds"))
 TRAITS = ("diameter_mm", "crotch_angle_deg", "length_cm", "height_cm")
 
 
@@ -288,40 +285,6 @@ def test_cli_scan_first_takes_from_the_completion_only_what_the_scan_cannot_meas
     assert row["diameter_mm"] == "" and "only 3 points" in row["notes"] and "completion: unreadable" in row["notes"]
     assert main([*scans, "--completed", completions[0], "--out", str(out)]) == 1
     assert "--completed names 1 clouds but 2 scans" in capsys.readouterr().err
-
-
-# --------------------------------------------------------------------------- the generated dataset
-
-def test_generated_dataset_base_diameters(capsys):
-    """Complete ground-truth clouds against the builder's base diameter (not tuned on: reported)."""
-    trees = DATASET / "trees"
-    if not trees.is_dir():
-        pytest.skip(f"no generated dataset at {DATASET}")
-    from real2sim.qsm import read_qsm
-
-    errors, local_errors = [], []
-    for folder in sorted(trees.iterdir()):
-        record = json.loads((folder / "tree.json").read_text())
-        trunk = read_qsm(folder / "skeletal_spheres.csv")[0].trunk
-        for branch in record["branches"][:5]:
-            origin = np.asarray(branch["origin_m"])
-            bdir = folder / "branches" / str(branch["branch_id"])
-            skeleton = np.load(bdir / "skeleton.npz")
-            traits = measure_branch(read_points(bdir / "complete.pcd"), trunk_axis_m=trunk.centers_m - origin,
-                                    trunk_radii_m=trunk.radii_m, junction_m=np.zeros(3))
-            _no_nan(traits)
-            if traits.diameter_mm is None:
-                errors.append(np.inf)
-                continue
-            errors.append(traits.diameter_mm - 2000 * branch["base_radius_m"])
-            s = arc_length_m(skeleton["centers"].astype(np.float64))
-            local_errors.append(traits.diameter_mm - 2000 * np.interp(traits.diameter_arc_m, s, skeleton["radii"]))
-    errors, local_errors = np.abs(errors), np.abs(local_errors)
-    with capsys.disabled():
-        print(f"\n[traits] {len(errors)} branches: diameter MAE vs builder base {errors[np.isfinite(errors)].mean():.2f} mm, "
-              f"{(errors < 3).mean():.0%} within 3 mm; vs true radius at the measured arc {local_errors.mean():.2f} mm")
-    assert (errors < 3.0).mean() >= 0.75
-    assert local_errors.mean() < 0.5
 
 
 def test_fill_unmeasured_trusts_the_primary_and_fills_only_its_gaps():
