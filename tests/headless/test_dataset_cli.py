@@ -100,8 +100,8 @@ def test_complete_clouds_measure_the_builders_base_diameter(orchard):
             local_errors_mm.append(traits.diameter_mm - true_diameter_mm)
     errors_mm, local_errors_mm = np.abs(errors_mm), np.abs(local_errors_mm)
     assert len(errors_mm) >= 9
-    # The base diameter is the builder's at the junction; the characterizer measures a little way out, past the
-    # collar, so it is compared loosely there and tightly against the true radius at the arc it measured.
+    # The builder's base diameter is at the junction and the characterizer measures further along the tapering
+    # branch: loosely against the first, tightly against the true radius at the arc it measured.
     assert (errors_mm < 3.0).mean() >= 0.75
     assert local_errors_mm.mean() < 0.5
 
