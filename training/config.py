@@ -42,7 +42,7 @@ class TrainSettings:
 @dataclass(frozen=True)
 class LossSettings:
     """Weights of L_J = cd_coarse CD(coarse) + cd_dense CD(dense) + denoise + repulsion L_R + gan L_G + skeleton L_S
-    + variance L_V, and how many points the chamfer and repulsion terms see."""
+    + variance L_V + surface, and how many points the chamfer and repulsion terms see."""
 
     cd_coarse: float = 1.0
     cd_dense: float = 1.0
@@ -57,6 +57,11 @@ class LossSettings:
     # chamfer's (measured, docs/training.md).
     gan_from_epoch: int = 0
     variance_uses_radii: bool = True  # variance of distance minus radius: 0 for a correct tapered branch
+    # Stage 2, any variant: mean |distance to the true axis - radius| of the coarse and dense points
+    # within surface_reach radii of it. Not in the paper (0 keeps it off): its variance term is blind
+    # to a surface shifted inward or outward as a whole.
+    surface: float = 0.0
+    surface_reach: float = 3.0
     # Points drawn at random (per step) from the dense output and the complete cloud for the chamfer
     # and repulsion terms; 0 = all. Chamfer on 16384 x 16384 is most of a CPU step.
     cd_points: int = 0

@@ -28,7 +28,8 @@ from training import losses
 from training.config import ConfigError, TrainingConfig, config_from_dict, load_config
 
 CHECKPOINT_FORMAT = 1
-LOG_TERMS = ("cd_coarse", "cd_dense", "denoise", "repulsion", "skeleton", "gan", "variance", "discriminator")
+LOG_TERMS = ("cd_coarse", "cd_dense", "denoise", "repulsion", "skeleton", "gan", "variance", "discriminator",
+             "surface")
 LOG_COLUMNS = ("epoch", "stage", "lr", "train_total", "train_cd_dense", "val_cd_l1_x1000", "seconds",
                *(f"train_{term}" for term in LOG_TERMS if term != "cd_dense"))
 
@@ -107,6 +108,10 @@ def generator_losses(outputs: dict, batch: dict, run: Run, epoch: int) -> dict[s
         radii = batch["skeleton_radii"] if w.variance_uses_radii else None
         terms["variance"] = w.variance * (losses.variance_loss(outputs["coarse"], batch["skeleton"], radii)
                                           + losses.variance_loss(outputs["dense"], batch["skeleton"], radii))
+    if w.surface > 0 and run.stage == 2:
+        terms["surface"] = w.surface * sum(
+            losses.surface_loss(points, batch["skeleton"], batch["skeleton_radii"], w.surface_reach)
+            for points in (outputs["coarse"], dense_for_cd))
     terms["total"] = sum(terms.values())
     return terms
 
