@@ -59,9 +59,10 @@ class LossSettings:
     variance_uses_radii: bool = True  # variance of distance minus radius: 0 for a correct tapered branch
     # Stage 2, any variant: mean |distance to the true axis - radius| of the coarse and dense points
     # within surface_reach radii of it. Not in the paper (0 keeps it off): its variance term is blind
-    # to a surface shifted inward or outward as a whole.
+    # to a surface shifted inward or outward as a whole. At 1.5 radii the complete clouds of fb16
+    # score 0.0003 (normalised); at 3 radii the trunk around the junction reaches in (0.004).
     surface: float = 0.0
-    surface_reach: float = 3.0
+    surface_reach: float = 1.5
     # Points drawn at random (per step) from the dense output and the complete cloud for the chamfer
     # and repulsion terms; 0 = all. Chamfer on 16384 x 16384 is most of a CPU step.
     cd_points: int = 0
