@@ -1,15 +1,20 @@
-"""Evaluate a checkpoint on a dataset split, in metres: completion CD, F-score, skeleton CD and radius error.
+"""Evaluate a checkpoint on a dataset split, in metres: completion CD, F-score, surface offset, skeleton CD and radius error.
 
     python -m training.evaluate --checkpoint RUN/best.pt --data DIR --split test --out FILE.json
 
 Every view of every sample is completed (the partial normalised as in training, the output
 inverted back to metres). FILE.json holds the summary and one record per sample and view.
+The surface offset is what the diameters depend on, which the chamfer distance does not
+isolate: how far the dense points near the primary branch (within SURFACE_REACH radii of its
+true axis) lie from its true surface, as a mean absolute and a mean signed value (negative:
+the completion reads the branch thin); null for a view with no point near the axis.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -19,6 +24,7 @@ from training import ops
 from training.config import ConfigError, config_from_dict
 
 FSCORE_THRESHOLD_M = 0.01  # 1 cm: the scale of a branch diameter error that changes a pruning decision
+SURFACE_REACH = 1.5  # radii from the true axis: the primary branch's surface, without sub-branches or trunk
 
 
 @torch.no_grad()
@@ -42,7 +48,8 @@ def evaluate(checkpoint: Path, data: Path, split: str, batch_size: int = 8) -> d
             batch = collate([dataset[i] for i in range(start, min(start + batch_size, len(dataset)))])
             records += _batch_records(model, batch, view, config.uses_skeleton)
     return {"checkpoint": str(checkpoint), "split": split, "samples": len(dataset), "views": dataset.views,
-            "fscore_threshold_m": FSCORE_THRESHOLD_M, "summary": _means(records), "records": records}
+            "fscore_threshold_m": FSCORE_THRESHOLD_M, "surface_reach_radii": SURFACE_REACH,
+            "summary": _means(records), "records": records}
 
 
 def _batch_records(model, batch: dict, view: int, with_skeleton: bool) -> list[dict]:
@@ -51,26 +58,38 @@ def _batch_records(model, batch: dict, view: int, with_skeleton: bool) -> list[d
     center = batch["center"][:, None, :]
     to_metres = lambda points: points * scale + center  # noqa: E731  the inverse of the partial's normalisation
     dense, complete = to_metres(outputs["dense"]), to_metres(batch["complete"])
+    true_skeleton, true_radii = to_metres(batch["skeleton"]), batch["skeleton_radii"] * batch["scale"][:, None]
+    offsets, near = ops.surface_offsets(dense, true_skeleton, true_radii, SURFACE_REACH)
+    counted = near.sum(1).to(dense.dtype)
+    per_point_mean = lambda values: torch.where(  # noqa: E731  nan where no point is near (written as null)
+        counted > 0, torch.where(near, values, torch.zeros_like(values)).sum(1) / counted.clamp_min(1), torch.nan)
     metrics = {
         "cd_l1_x1000": 1000 * ops.chamfer_distance(dense, complete, norm="l1"),
         "cd_l2_x1000": 1000 * ops.chamfer_distance(dense, complete, norm="l2"),
         "fscore": ops.fscore(dense, complete, FSCORE_THRESHOLD_M),
+        "surface_offset_mm": 1000 * per_point_mean(offsets.abs()),
+        "surface_bias_mm": 1000 * per_point_mean(offsets),
     }
     if with_skeleton:
-        skeleton, true_skeleton = to_metres(outputs["skeleton"]), to_metres(batch["skeleton"])
+        skeleton = to_metres(outputs["skeleton"])
         radii = outputs["skeleton_radii"] * batch["scale"][:, None]
-        true_radii = batch["skeleton_radii"] * batch["scale"][:, None]
         metrics["skeleton_cd_l1_x1000"] = 1000 * ops.chamfer_distance(skeleton, true_skeleton, norm="l1")
         _, nearest = ops.nearest_neighbour(skeleton, true_skeleton)
         matched = torch.gather(true_radii, 1, nearest)
         metrics["skeleton_radius_mae_mm"] = 1000 * (radii - matched).abs().mean(dim=1)
-    return [{"sample_id": batch["sample_id"][i], "view": view, **{k: float(v[i]) for k, v in metrics.items()}}
+    value = lambda v: None if math.isnan(v) else v  # noqa: E731
+    return [{"sample_id": batch["sample_id"][i], "view": view, **{k: value(float(v[i])) for k, v in metrics.items()}}
             for i in range(len(dense))]
 
 
 def _means(records: list[dict]) -> dict:
+    """Each metric's mean over the records that have it (a null surface offset is left out)."""
     keys = [k for k in records[0] if k not in ("sample_id", "view")] if records else []
-    return {k: sum(r[k] for r in records) / len(records) for k in keys}
+    summary = {}
+    for key in keys:
+        values = [r[key] for r in records if r[key] is not None]
+        summary[key] = sum(values) / len(values) if values else None
+    return summary
 
 
 def main(argv: list[str] | None = None) -> int:

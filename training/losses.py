@@ -282,31 +282,16 @@ def surface_loss(points: Tensor, skeleton: Tensor, skeleton_radii: Tensor, reach
     """Per sample, mean |distance to the skeleton's axis - its radius| of the points near it; batch mean.
 
     ``points`` (B, N, 3) predicted, ``skeleton`` (B, S, 3) ground-truth centres, ``skeleton_radii``
-    (B, S). Each point is measured perpendicular to the chord from its nearest centre to that
-    centre's nearest other centre (the local axis of a chain of centres, in any order), and is
-    counted when it lies within ``reach`` x the radius of that axis and within one centre spacing
-    along it: sub-branches, the junction patch and points past the ends are left to the chamfer.
-    The variance loss cannot see a surface shifted inward or outward as a whole (its variance
-    is 0); this term is that offset, in the normalised units of the points. A sample with no
-    point near its axis adds 0.
+    (B, S); which points count (within ``reach`` radii of the axis, not past its ends) is
+    :func:`training.ops.surface_offsets`: sub-branches and the junction patch are left to the
+    chamfer. The variance loss cannot see a surface shifted inward or outward as a whole (its
+    variance is 0); this term is that offset, in the normalised units of the points. A sample
+    with no point near its axis adds 0.
     """
     _check_points("points", points)
     _check_points("skeleton", skeleton)
-    if skeleton.shape[1] < 2:
-        raise ValueError(f"skeleton needs at least 2 centres for an axis, got {skeleton.shape[1]}")
     with _full_precision(points):
-        x, s = _f32(points), _f32(skeleton).detach()
-        r = _radii("skeleton_radii", skeleton_radii, *skeleton.shape[:2]).detach()
-        gaps = torch.cdist(s, s) + torch.diag(torch.full((s.shape[1],), math.inf, device=s.device))
-        spacing, neighbour = gaps.min(dim=2)  # (B, S)
-        axis = torch.gather(s, 1, neighbour.unsqueeze(-1).expand_as(s)) - s
-        axis = axis / spacing.clamp_min(1e-12).unsqueeze(-1)
-        _, index = ops.nearest_neighbour(x.detach(), s)
-        pick = lambda t: torch.gather(t, 1, index.unsqueeze(-1).expand(-1, -1, t.shape[-1]))  # noqa: E731
-        rel = x - pick(s)
-        along = (rel * pick(axis)).sum(-1)
-        perp = _safe_sqrt(((rel - along.unsqueeze(-1) * pick(axis)) ** 2).sum(-1))
-        radius, gap = r.gather(1, index), spacing.gather(1, index)
-        near = (perp <= reach * radius) & (along.abs() <= gap)
-        offset = torch.where(near, (perp - radius).abs(), torch.zeros_like(perp))
+        r = _radii("skeleton_radii", skeleton_radii, *skeleton.shape[:2])
+        offset, near = ops.surface_offsets(_f32(points), _f32(skeleton), r, reach)
+        offset = torch.where(near, offset.abs(), torch.zeros_like(offset))
         return (offset.sum(1) / near.sum(1).clamp_min(1)).mean()

@@ -49,6 +49,7 @@ __all__ = [
     "knn_index",
     "nearest_neighbour",
     "square_distances",
+    "surface_offsets",
 ]
 
 # Rows of the distance matrix (summed over the batch) that the chunked searches hold at
@@ -399,3 +400,31 @@ def fscore(pred: Tensor, gt: Tensor, threshold: float, chunk: int | None = DEFAU
             total > 0, 2 * precision * recall / torch.where(total > 0, total, torch.ones_like(total)),
             torch.zeros_like(total),
         )
+
+
+def surface_offsets(points: Tensor, centres: Tensor, radii: Tensor, reach: float = 1.5) -> tuple[Tensor, Tensor]:
+    """(B, N, 3) points, (B, S, 3) skeleton centres, (B, S) radii -> (B, N) signed offset from the surface, (B, N) near.
+
+    offset = distance to the local axis - its radius (negative inside the branch), where the
+    local axis runs through a point's nearest centre toward that centre's nearest other centre
+    (a chain of centres in any order). near: the point lies within reach x that radius of the
+    axis and within one centre spacing along it (False for sub-branches, the trunk around the
+    junction and points past the ends). Differentiable in points; centres and radii are constant.
+    """
+    _check_pair(points, centres, ("points", "centres"))
+    if centres.shape[-1] != 3 or centres.shape[1] < 2:
+        raise ValueError(f"centres must be (B, S >= 2, 3), got {tuple(centres.shape)}")
+    if radii.shape != centres.shape[:2]:
+        raise ValueError(f"radii must be {tuple(centres.shape[:2])}, got {tuple(radii.shape)}")
+    s, r = centres.detach(), radii.detach()
+    gaps = torch.cdist(s, s) + torch.diag(torch.full((s.shape[1],), float("inf"), dtype=s.dtype, device=s.device))
+    spacing, neighbour = gaps.min(dim=2)  # (B, S)
+    axis = (torch.gather(s, 1, neighbour.unsqueeze(-1).expand_as(s)) - s) / spacing.clamp_min(1e-12).unsqueeze(-1)
+    index = _nearest_index(points.detach(), s, DEFAULT_CHUNK)
+    pick = lambda t: torch.gather(t, 1, index.unsqueeze(-1).expand(-1, -1, t.shape[-1]))  # noqa: E731
+    rel = points - pick(s)
+    along = (rel * pick(axis)).sum(-1)
+    perp = _safe_sqrt(((rel - along.unsqueeze(-1) * pick(axis)) ** 2).sum(-1))
+    radius = r.gather(1, index)
+    near = (perp <= reach * radius) & (along.abs() <= spacing.gather(1, index))
+    return perp - radius, near

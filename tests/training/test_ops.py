@@ -452,3 +452,54 @@ def test_outputs_follow_input_device_and_dtype(device):
     if device == "cuda":  # same answers as on the CPU
         assert torch.equal(ops.furthest_point_sample(a.cpu(), 8), outs[0].cpu())
         torch.testing.assert_close(ops.chamfer_distance(a.cpu(), c.cpu()), outs[7].cpu())
+
+
+# ---- surface offsets ---------------------------------------------------------------
+
+def np_surface_offsets(points, centres, radii, reach):
+    """One point at a time: nearest centre, its nearest other centre gives the axis."""
+    offsets, near = np.zeros(points.shape[:2]), np.zeros(points.shape[:2], dtype=bool)
+    for b in range(len(points)):
+        for n, p in enumerate(points[b]):
+            i = int(np.argmin(np.linalg.norm(centres[b] - p, axis=1)))
+            others = np.linalg.norm(centres[b] - centres[b, i], axis=1)
+            others[i] = np.inf
+            j = int(np.argmin(others))
+            axis = (centres[b, j] - centres[b, i]) / others[j]
+            rel = p - centres[b, i]
+            along = rel @ axis
+            perp = np.linalg.norm(rel - along * axis)
+            offsets[b, n] = perp - radii[b, i]
+            near[b, n] = perp <= reach * radii[b, i] and abs(along) <= others[j]
+    return offsets, near
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_surface_offsets_match_numpy(dtype):
+    rng = np.random.default_rng(7)
+    t = np.linspace(0, 1, 30)
+    chain = np.stack([0.2 * np.sin(2 * t), 0.1 * t, t], axis=-1)[None] + 0.003 * rng.normal(size=(2, 30, 3))
+    chain = np.stack([c[rng.permutation(30)] for c in chain])  # any order
+    radii = 0.02 + 0.01 * rng.random((2, 30))
+    points = chain[:, rng.integers(0, 30, 200)] + 0.03 * rng.normal(size=(2, 200, 3))
+    f = lambda a: torch.from_numpy(a).to(dtype)  # noqa: E731
+    offsets, near = ops.surface_offsets(f(points), f(chain), f(radii), reach=1.5)
+    want_offsets, want_near = np_surface_offsets(points, chain, radii, 1.5)
+    np.testing.assert_allclose(offsets.numpy(), want_offsets, **tol(dtype))
+    assert (near.numpy() == want_near).mean() > 0.99  # a point exactly on a cut-off may round either way
+    assert 0.2 < want_near.mean() < 0.9
+
+
+def test_surface_offsets_of_a_cylinder_and_a_ring_outside_it():
+    centres = torch.stack([torch.zeros(40), torch.zeros(40), torch.linspace(0, 0.39, 40)], -1)[None]
+    radii = torch.full((1, 40), 0.02)
+    phi = torch.linspace(0, 2 * np.pi, 36)[:-1]
+    ring = torch.stack([torch.cos(phi), torch.sin(phi), torch.zeros_like(phi)], -1)
+    heights = torch.tensor([0.103, 0.2, 0.255])[:, None, None] * torch.tensor([0, 0, 1.0])
+    on = (heights + 0.02 * ring).reshape(1, -1, 3)
+    offsets, near = ops.surface_offsets(on, centres, radii)
+    assert near.all() and offsets.abs().max() < 1e-6
+    offsets, near = ops.surface_offsets(on * torch.tensor([1.2, 1.2, 1.0]), centres, radii)
+    assert near.all() and torch.allclose(offsets, torch.full_like(offsets, 0.004), atol=1e-6)
+    _, near = ops.surface_offsets(on * torch.tensor([1.6, 1.6, 1.0]) + torch.tensor([0, 0, 0.5]), centres, radii)
+    assert not near.any()  # off the axis (1.6 radii) and past its end

@@ -8,6 +8,7 @@ import socket
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
@@ -170,6 +171,36 @@ def test_evaluate_reports_metres_for_every_sample_and_view(branch_dataset, tmp_p
     result = json.loads(out.read_text())
     assert result["samples"] == 2 and result["views"] == 2 and len(result["records"]) == 4
     summary = result["summary"]
-    assert {"cd_l1_x1000", "cd_l2_x1000", "fscore", "skeleton_cd_l1_x1000", "skeleton_radius_mae_mm"} <= set(summary)
+    assert {"cd_l1_x1000", "cd_l2_x1000", "fscore", "surface_offset_mm", "surface_bias_mm", "skeleton_cd_l1_x1000",
+            "skeleton_radius_mae_mm"} <= set(summary)
     # an untrained tiny model on tubes of 30-60 cm: CD-l1 of centimetres, not of normalised units
     assert 1 < summary["cd_l1_x1000"] < 500 and 0 <= summary["fscore"] <= 1
+
+
+def test_evaluate_surface_offset_is_millimetres_off_the_true_surface(branch_dataset):
+    """A completion that is the true tube shrunk 20 % toward its axis reads 0.2 x its radius thin, in mm."""
+    from training.evaluate import _batch_records
+
+    dataset = BranchDataset(branch_dataset, "train", 2048, augment=False, seed=0)
+    batch = collate([dataset[0], dataset[1]])
+    start, end = batch["skeleton"][:, :1], batch["skeleton"][:, -1:]
+    axis = (end - start) / torch.linalg.norm(end - start, dim=-1, keepdim=True)
+
+    def toward_axis(points, fraction):
+        foot = start + ((points - start) * axis).sum(-1, keepdim=True) * axis
+        return foot + fraction * (points - foot)
+
+    def model_returning(fraction):
+        return lambda partial: {"dense": toward_axis(batch["complete"], fraction)}
+
+    exact = _batch_records(model_returning(1.0), batch, 0, with_skeleton=False)
+    shrunk = _batch_records(model_returning(0.8), batch, 0, with_skeleton=False)
+    for i, (a, b) in enumerate(zip(exact, shrunk)):
+        # not 0: a point takes its nearest centre's radius, and the tube tapers by up to 0.03 mm in half a spacing
+        assert a["cd_l1_x1000"] < 1e-3 and abs(a["surface_offset_mm"]) < 0.05 and abs(a["surface_bias_mm"]) < 0.05
+        complete = batch["complete"][i] * batch["scale"][i] + batch["center"][i]
+        along = ((complete - (start[i, 0] * batch["scale"][i] + batch["center"][i])) * axis[i, 0]).sum(-1)
+        length = float(torch.linalg.norm(end[i, 0] - start[i, 0]) * batch["scale"][i])
+        radii = np.interp(along.numpy(), np.linspace(0, length, 100), (batch["skeleton_radii"][i] * batch["scale"][i]).numpy())
+        assert b["surface_bias_mm"] == pytest.approx(-200 * radii.mean(), rel=0.03)
+        assert b["surface_offset_mm"] == pytest.approx(-b["surface_bias_mm"], rel=1e-5)
