@@ -15,6 +15,10 @@ from pathlib import Path
 
 VARIANTS = ("adapointr", "joint-gs", "joint-gsv")
 CONFIG_FOLDER = Path(__file__).resolve().parent / "configs"
+# Radii from a true axis within which a point belongs to the primary branch's surface (the surface
+# loss and training.evaluate's surface offset). At 1.5 the complete clouds of fb16 score 0.0003
+# (normalised); at 3 the trunk around the junction reaches in (0.004).
+SURFACE_REACH_RADII = 1.5
 
 
 class ConfigError(ValueError):
@@ -59,10 +63,9 @@ class LossSettings:
     variance_uses_radii: bool = True  # variance of distance minus radius: 0 for a correct tapered branch
     # Stage 2, any variant: mean |distance to the true axis - radius| of the coarse and dense points
     # within surface_reach radii of it. Not in the paper (0 keeps it off): its variance term is blind
-    # to a surface shifted inward or outward as a whole. At 1.5 radii the complete clouds of fb16
-    # score 0.0003 (normalised); at 3 radii the trunk around the junction reaches in (0.004).
+    # to a surface shifted inward or outward as a whole.
     surface: float = 0.0
-    surface_reach: float = 1.5
+    surface_reach: float = SURFACE_REACH_RADII
     # Points drawn at random (per step) from the dense output and the complete cloud for the chamfer
     # and repulsion terms; 0 = all. Chamfer on 16384 x 16384 is most of a CPU step.
     cd_points: int = 0

@@ -5,7 +5,7 @@
 Every view of every sample is completed (the partial normalised as in training, the output
 inverted back to metres). FILE.json holds the summary and one record per sample and view.
 The surface offset is what the diameters depend on, which the chamfer distance does not
-isolate: how far the dense points near the primary branch (within SURFACE_REACH radii of its
+isolate: how far the dense points near the primary branch (within SURFACE_REACH_RADII radii of its
 true axis) lie from its true surface, as a mean absolute and a mean signed value (negative:
 the completion reads the branch thin); null for a view with no point near the axis.
 """
@@ -21,10 +21,9 @@ from pathlib import Path
 import torch
 
 from training import ops
-from training.config import ConfigError, config_from_dict
+from training.config import SURFACE_REACH_RADII, ConfigError, config_from_dict
 
 FSCORE_THRESHOLD_M = 0.01  # 1 cm: the scale of a branch diameter error that changes a pruning decision
-SURFACE_REACH = 1.5  # radii from the true axis: the primary branch's surface, without sub-branches or trunk
 
 
 @torch.no_grad()
@@ -48,7 +47,7 @@ def evaluate(checkpoint: Path, data: Path, split: str, batch_size: int = 8) -> d
             batch = collate([dataset[i] for i in range(start, min(start + batch_size, len(dataset)))])
             records += _batch_records(model, batch, view, config.uses_skeleton)
     return {"checkpoint": str(checkpoint), "split": split, "samples": len(dataset), "views": dataset.views,
-            "fscore_threshold_m": FSCORE_THRESHOLD_M, "surface_reach_radii": SURFACE_REACH,
+            "fscore_threshold_m": FSCORE_THRESHOLD_M, "surface_reach_radii": SURFACE_REACH_RADII,
             "summary": _means(records), "records": records}
 
 
@@ -59,7 +58,7 @@ def _batch_records(model, batch: dict, view: int, with_skeleton: bool) -> list[d
     to_metres = lambda points: points * scale + center  # noqa: E731  the inverse of the partial's normalisation
     dense, complete = to_metres(outputs["dense"]), to_metres(batch["complete"])
     true_skeleton, true_radii = to_metres(batch["skeleton"]), batch["skeleton_radii"] * batch["scale"][:, None]
-    offsets, near = ops.surface_offsets(dense, true_skeleton, true_radii, SURFACE_REACH)
+    offsets, near = ops.surface_offsets(dense, true_skeleton, true_radii, SURFACE_REACH_RADII)
     counted = near.sum(1).to(dense.dtype)
     per_point_mean = lambda values: torch.where(  # noqa: E731  nan where no point is near (written as null)
         counted > 0, torch.where(near, values, torch.zeros_like(values)).sum(1) / counted.clamp_min(1), torch.nan)

@@ -278,7 +278,7 @@ def variance_loss(points: Tensor, skeleton: Tensor, skeleton_radii: Tensor | Non
         return ((d - d.mean(1, keepdim=True)) ** 2).mean(1).mean()
 
 
-def surface_loss(points: Tensor, skeleton: Tensor, skeleton_radii: Tensor, reach: float = 1.5) -> Tensor:
+def surface_loss(points: Tensor, skeleton: Tensor, skeleton_radii: Tensor, reach: float) -> Tensor:
     """Per sample, mean |distance to the skeleton's axis - its radius| of the points near it; batch mean.
 
     ``points`` (B, N, 3) predicted, ``skeleton`` (B, S, 3) ground-truth centres, ``skeleton_radii``

@@ -402,7 +402,7 @@ def fscore(pred: Tensor, gt: Tensor, threshold: float, chunk: int | None = DEFAU
         )
 
 
-def surface_offsets(points: Tensor, centres: Tensor, radii: Tensor, reach: float = 1.5) -> tuple[Tensor, Tensor]:
+def surface_offsets(points: Tensor, centres: Tensor, radii: Tensor, reach: float) -> tuple[Tensor, Tensor]:
     """(B, N, 3) points, (B, S, 3) skeleton centres, (B, S) radii -> (B, N) signed offset from the surface, (B, N) near.
 
     offset = distance to the local axis - its radius (negative inside the branch), where the

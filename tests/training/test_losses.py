@@ -267,10 +267,10 @@ def _between_rings(radius, count=50, ring=24):
 
 def test_surface_zero_on_a_tapered_cone_and_between_its_centres():
     points, skeleton, radii = _branch(lambda t: 0.06 - 0.04 * t)
-    assert losses.surface_loss(points, skeleton, radii).item() < 1e-6
+    assert losses.surface_loss(points, skeleton, radii, 1.5).item() < 1e-6
     # perpendicular to the axis, not to the nearest centre (which is 0.0068 off here)
     points, skeleton, radii = _between_rings(0.02)
-    assert losses.surface_loss(points, skeleton, radii).item() < 1e-6
+    assert losses.surface_loss(points, skeleton, radii, 1.5).item() < 1e-6
     to_centre = np.linalg.norm(points[0].numpy()[:, None] - skeleton[0].numpy()[None], axis=2).min(1)
     assert np.mean(to_centre - 0.02) > 1e-4
 
@@ -280,23 +280,23 @@ def test_surface_measures_a_shrunk_surface_the_variance_misses():
     axis_foot = skeleton[0].repeat_interleave(24, dim=0)
     shrunk = (axis_foot + 0.8 * (points[0] - axis_foot)).unsqueeze(0)
     expected = 0.2 * radii[0].numpy().mean()  # every ring 20 % inside its radius
-    assert losses.surface_loss(shrunk, skeleton, radii).item() == pytest.approx(expected, rel=1e-4)
+    assert losses.surface_loss(shrunk, skeleton, radii, 1.5).item() == pytest.approx(expected, rel=1e-4)
     cylinder, cylinder_skeleton, cylinder_radii = _branch(lambda t: np.full_like(t, 0.05))
     thin = cylinder_skeleton[0].repeat_interleave(24, dim=0)
     thin = (thin + 0.8 * (cylinder[0] - thin)).unsqueeze(0)  # a cylinder read 20 % thin
     assert losses.variance_loss(thin, cylinder_skeleton, cylinder_radii).item() < 1e-8
-    assert losses.surface_loss(thin, cylinder_skeleton, cylinder_radii).item() == pytest.approx(0.01, rel=1e-4)
+    assert losses.surface_loss(thin, cylinder_skeleton, cylinder_radii, 1.5).item() == pytest.approx(0.01, rel=1e-4)
     shuffled = torch.randperm(skeleton.shape[1], generator=torch.Generator().manual_seed(0))
-    assert losses.surface_loss(shrunk, skeleton[:, shuffled], radii[:, shuffled]).item() == pytest.approx(expected, rel=1e-4)
+    assert losses.surface_loss(shrunk, skeleton[:, shuffled], radii[:, shuffled], 1.5).item() == pytest.approx(expected, rel=1e-4)
     p = shrunk.clone().requires_grad_(True)
-    losses.surface_loss(p, skeleton, radii).backward()
+    losses.surface_loss(p, skeleton, radii, 1.5).backward()
     outward = (shrunk[0] - axis_foot)
     assert ((p.grad[0] * outward).sum(1) < 0).all()  # descending the loss moves every point outward
 
 
 def test_surface_ignores_points_off_the_branch_and_is_batch_independent():
     points, skeleton, radii = _branch(lambda t: np.full_like(t, 0.02), noise=0.002, seed=3)
-    noisy = losses.surface_loss(points, skeleton, radii).item()
+    noisy = losses.surface_loss(points, skeleton, radii, 1.5).item()
     assert noisy > 1e-4
     axis = (skeleton[0, -1] - skeleton[0, 0]) / torch.linalg.norm(skeleton[0, -1] - skeleton[0, 0])
     side = torch.linalg.cross(axis, torch.tensor([1.0, 0.0, 0.0]))
@@ -304,11 +304,11 @@ def test_surface_ignores_points_off_the_branch_and_is_batch_independent():
     sub_branch = skeleton[0, 20:30] + 0.07 * side  # 3.5 radii off the axis
     past_tip = skeleton[0, -1] + 0.05 * axis + 0.01 * side
     extra = torch.cat([points[0], sub_branch, past_tip[None]]).unsqueeze(0)
-    assert losses.surface_loss(extra, skeleton, radii).item() == pytest.approx(noisy, rel=1e-5)
-    two = losses.surface_loss(_twice(points), _twice(skeleton), _twice(radii)).item()
+    assert losses.surface_loss(extra, skeleton, radii, 1.5).item() == pytest.approx(noisy, rel=1e-5)
+    two = losses.surface_loss(_twice(points), _twice(skeleton), _twice(radii), 1.5).item()
     assert two == pytest.approx(noisy, rel=1e-6)
     far = (skeleton + 1.0).expand(1, -1, -1)  # no point near this skeleton: adds 0, not nan
-    assert losses.surface_loss(points, far, radii).item() == 0.0
+    assert losses.surface_loss(points, far, radii, 1.5).item() == 0.0
 
 
 def test_losses_stay_float32_under_autocast():

@@ -497,9 +497,9 @@ def test_surface_offsets_of_a_cylinder_and_a_ring_outside_it():
     ring = torch.stack([torch.cos(phi), torch.sin(phi), torch.zeros_like(phi)], -1)
     heights = torch.tensor([0.103, 0.2, 0.255])[:, None, None] * torch.tensor([0, 0, 1.0])
     on = (heights + 0.02 * ring).reshape(1, -1, 3)
-    offsets, near = ops.surface_offsets(on, centres, radii)
+    offsets, near = ops.surface_offsets(on, centres, radii, 1.5)
     assert near.all() and offsets.abs().max() < 1e-6
-    offsets, near = ops.surface_offsets(on * torch.tensor([1.2, 1.2, 1.0]), centres, radii)
+    offsets, near = ops.surface_offsets(on * torch.tensor([1.2, 1.2, 1.0]), centres, radii, 1.5)
     assert near.all() and torch.allclose(offsets, torch.full_like(offsets, 0.004), atol=1e-6)
-    _, near = ops.surface_offsets(on * torch.tensor([1.6, 1.6, 1.0]) + torch.tensor([0, 0, 0.5]), centres, radii)
+    _, near = ops.surface_offsets(on * torch.tensor([1.6, 1.6, 1.0]) + torch.tensor([0, 0, 0.5]), centres, radii, 1.5)
     assert not near.any()  # off the axis (1.6 radii) and past its end
