@@ -7,7 +7,9 @@ inverted back to metres). FILE.json holds the summary and one record per sample 
 The surface offset is what the diameters depend on, which the chamfer distance does not
 isolate: how far the dense points near the primary branch (within SURFACE_REACH_RADII radii of its
 true axis) lie from its true surface, as a mean absolute and a mean signed value (negative:
-the completion reads the branch thin); null for a view with no point near the axis.
+the completion reads the branch thin); null for a view with no point near the axis. The same
+for the partial (the model's 2048 input points) says whether the completion's surface is better
+than the scan's.
 """
 
 from __future__ import annotations
@@ -58,17 +60,14 @@ def _batch_records(model, batch: dict, view: int, with_skeleton: bool) -> list[d
     to_metres = lambda points: points * scale + center  # noqa: E731  the inverse of the partial's normalisation
     dense, complete = to_metres(outputs["dense"]), to_metres(batch["complete"])
     true_skeleton, true_radii = to_metres(batch["skeleton"]), batch["skeleton_radii"] * batch["scale"][:, None]
-    offsets, near = ops.surface_offsets(dense, true_skeleton, true_radii, SURFACE_REACH_RADII)
-    counted = near.sum(1).to(dense.dtype)
-    per_point_mean = lambda values: torch.where(  # noqa: E731  nan where no point is near (written as null)
-        counted > 0, torch.where(near, values, torch.zeros_like(values)).sum(1) / counted.clamp_min(1), torch.nan)
     metrics = {
         "cd_l1_x1000": 1000 * ops.chamfer_distance(dense, complete, norm="l1"),
         "cd_l2_x1000": 1000 * ops.chamfer_distance(dense, complete, norm="l2"),
         "fscore": ops.fscore(dense, complete, FSCORE_THRESHOLD_M),
-        "surface_offset_mm": 1000 * per_point_mean(offsets.abs()),
-        "surface_bias_mm": 1000 * per_point_mean(offsets),
     }
+    for name, points in (("surface", dense), ("partial_surface", to_metres(batch["partial"]))):
+        offset_mm, bias_mm = _surface_offset_mm(points, true_skeleton, true_radii)
+        metrics[f"{name}_offset_mm"], metrics[f"{name}_bias_mm"] = offset_mm, bias_mm
     if with_skeleton:
         skeleton = to_metres(outputs["skeleton"])
         radii = outputs["skeleton_radii"] * batch["scale"][:, None]
@@ -79,6 +78,15 @@ def _batch_records(model, batch: dict, view: int, with_skeleton: bool) -> list[d
     value = lambda v: None if math.isnan(v) else v  # noqa: E731
     return [{"sample_id": batch["sample_id"][i], "view": view, **{k: value(float(v[i])) for k, v in metrics.items()}}
             for i in range(len(dense))]
+
+
+def _surface_offset_mm(points: torch.Tensor, centres: torch.Tensor, radii: torch.Tensor) -> tuple:
+    """(B,) mean |offset| and mean signed offset (mm) of the points near the true axis; nan where none is."""
+    offsets, near = ops.surface_offsets(points, centres, radii, SURFACE_REACH_RADII)
+    counted = near.sum(1).to(points.dtype)
+    mean = lambda values: torch.where(  # noqa: E731
+        counted > 0, torch.where(near, values, torch.zeros_like(values)).sum(1) / counted.clamp_min(1), torch.nan)
+    return 1000 * mean(offsets.abs()), 1000 * mean(offsets)
 
 
 def _means(records: list[dict]) -> dict:

@@ -171,8 +171,8 @@ def test_evaluate_reports_metres_for_every_sample_and_view(branch_dataset, tmp_p
     result = json.loads(out.read_text())
     assert result["samples"] == 2 and result["views"] == 2 and len(result["records"]) == 4
     summary = result["summary"]
-    assert {"cd_l1_x1000", "cd_l2_x1000", "fscore", "surface_offset_mm", "surface_bias_mm", "skeleton_cd_l1_x1000",
-            "skeleton_radius_mae_mm"} <= set(summary)
+    assert {"cd_l1_x1000", "cd_l2_x1000", "fscore", "surface_offset_mm", "surface_bias_mm", "partial_surface_offset_mm",
+            "partial_surface_bias_mm", "skeleton_cd_l1_x1000", "skeleton_radius_mae_mm"} <= set(summary)
     # an untrained tiny model on tubes of 30-60 cm: CD-l1 of centimetres, not of normalised units
     assert 1 < summary["cd_l1_x1000"] < 500 and 0 <= summary["fscore"] <= 1
 
@@ -204,3 +204,4 @@ def test_evaluate_surface_offset_is_millimetres_off_the_true_surface(branch_data
         radii = np.interp(along.numpy(), np.linspace(0, length, 100), (batch["skeleton_radii"][i] * batch["scale"][i]).numpy())
         assert b["surface_bias_mm"] == pytest.approx(-200 * radii.mean(), rel=0.03)
         assert b["surface_offset_mm"] == pytest.approx(-b["surface_bias_mm"], rel=1e-5)
+        assert a["partial_surface_offset_mm"] == b["partial_surface_offset_mm"] < 0.05  # the fixture's views lie on the tube
