@@ -259,7 +259,7 @@ def test_variance_positive_for_noisy_points_and_batch_independent():
 # --------------------------------------------------------------------------- surface
 
 def _between_rings(radius, count=50, ring=24):
-    """A cylinder's points on rings halfway between its skeleton points (a third of the spacing off)."""
+    """A cylinder's points on rings a third of a spacing past its skeleton points (the last ring dropped)."""
     points, skeleton, radii = _branch(lambda t: np.full_like(t, radius), count, ring)
     step = (skeleton[0, 1] - skeleton[0, 0]) / 3.0
     return points[:, : -ring] + step, skeleton, radii
@@ -268,7 +268,7 @@ def _between_rings(radius, count=50, ring=24):
 def test_surface_zero_on_a_tapered_cone_and_between_its_centres():
     points, skeleton, radii = _branch(lambda t: 0.06 - 0.04 * t)
     assert losses.surface_loss(points, skeleton, radii, 1.5).item() < 1e-6
-    # perpendicular to the axis, not to the nearest centre (which is 0.0068 off here)
+    # perpendicular to the axis: the distance to the nearest centre, 0.0068 along it, is 1.1 mm more
     points, skeleton, radii = _between_rings(0.02)
     assert losses.surface_loss(points, skeleton, radii, 1.5).item() < 1e-6
     to_centre = np.linalg.norm(points[0].numpy()[:, None] - skeleton[0].numpy()[None], axis=2).min(1)
@@ -290,7 +290,7 @@ def test_surface_measures_a_shrunk_surface_the_variance_misses():
     assert losses.surface_loss(shrunk, skeleton[:, shuffled], radii[:, shuffled], 1.5).item() == pytest.approx(expected, rel=1e-4)
     p = shrunk.clone().requires_grad_(True)
     losses.surface_loss(p, skeleton, radii, 1.5).backward()
-    outward = (shrunk[0] - axis_foot)
+    outward = shrunk[0] - axis_foot
     assert ((p.grad[0] * outward).sum(1) < 0).all()  # descending the loss moves every point outward
 
 
