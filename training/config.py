@@ -61,6 +61,10 @@ class LossSettings:
     # chamfer's (measured, docs/training.md).
     gan_from_epoch: int = 0
     variance_uses_radii: bool = True  # variance of distance minus radius: 0 for a correct tapered branch
+    # Not in the paper: the variance over the points within surface_reach radii of the true axis only
+    # (needs variance_uses_radii). Over every point, sub-branch points push the branch's own surface
+    # outward (docs/training.md, the gradient probe).
+    variance_near_only: bool = False
     # Stage 2, any variant: mean |distance to the true axis - radius| of the coarse and dense points
     # within surface_reach radii of it. Not in the paper (0 keeps it off): its variance term is blind
     # to a surface shifted inward or outward as a whole.
@@ -73,6 +77,10 @@ class LossSettings:
     # Points drawn from the dense output and the complete cloud for the discriminator (one count for
     # both, so density tells nothing); 0 = the dense output's count.
     gan_points: int = 0
+
+    def __post_init__(self) -> None:
+        if self.variance_near_only and not self.variance_uses_radii:
+            raise ValueError("variance_near_only needs variance_uses_radii = true (the offsets are from the radii)")
 
 
 @dataclass(frozen=True)

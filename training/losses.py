@@ -254,7 +254,8 @@ def skeleton_cd_loss(pred: Tensor, gt: Tensor, pred_radii: Tensor | None = None,
         return loss.mean()
 
 
-def variance_loss(points: Tensor, skeleton: Tensor, skeleton_radii: Tensor | None = None) -> Tensor:
+def variance_loss(points: Tensor, skeleton: Tensor, skeleton_radii: Tensor | None = None,
+                  reach: float | None = None) -> Tensor:
     """L_V: per sample, the variance over points of the distance to the nearest skeleton point; batch mean.
 
     ``points`` (B, N, 3) predicted, ``skeleton`` (B, S, 3) ground-truth centres. With
@@ -266,9 +267,22 @@ def variance_loss(points: Tensor, skeleton: Tensor, skeleton_radii: Tensor | Non
     variance is taken per sample (population variance, over the N points) and then averaged over
     the batch; the published code took one variance over the whole batch. Gradients reach the
     points (the ground truth is constant).
+
+    With ``reach`` (radii needed) the variance is over the points near the axis only, of their
+    offset from the surface (:func:`training.ops.surface_offsets`): over every point, sub-branch
+    points far from the primary skeleton raise the mean distance, so the term pushes the points on
+    the branch's own surface outward toward it; near-only, it only draws them into one shell.
     """
     _check_points("points", points)
     _check_points("skeleton", skeleton)
+    if reach is not None:
+        if skeleton_radii is None:
+            raise ValueError("variance_loss: reach needs skeleton_radii")
+        with _full_precision(points):
+            r = _radii("skeleton_radii", skeleton_radii, *skeleton.shape[:2])
+            offset, near = ops.surface_offsets(_f32(points), _f32(skeleton), r, reach)
+            mean = _near_mean(offset, near)
+            return _near_mean((offset - mean.unsqueeze(1)) ** 2, near).mean()
     with _full_precision(points):
         x, s = _f32(points), _f32(skeleton)
         d, index = ops.nearest_neighbour(x, s.detach())
@@ -293,5 +307,10 @@ def surface_loss(points: Tensor, skeleton: Tensor, skeleton_radii: Tensor, reach
     with _full_precision(points):
         r = _radii("skeleton_radii", skeleton_radii, *skeleton.shape[:2])
         offset, near = ops.surface_offsets(_f32(points), _f32(skeleton), r, reach)
-        offset = torch.where(near, offset.abs(), torch.zeros_like(offset))
-        return (offset.sum(1) / near.sum(1).clamp_min(1)).mean()
+        return _near_mean(offset.abs(), near).mean()
+
+
+def _near_mean(values: Tensor, near: Tensor) -> Tensor:
+    """Per sample, the mean of values (B, N) where near (B, N) holds: (B,), 0 for a sample with none near."""
+    values = torch.where(near, values, torch.zeros_like(values))
+    return values.sum(1) / near.sum(1).clamp_min(1)

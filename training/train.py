@@ -106,8 +106,9 @@ def generator_losses(outputs: dict, batch: dict, run: Run, epoch: int) -> dict[s
         terms["gan"] = w.gan * losses.lsgan_generator_loss(run.discriminator(fake))
     if config.uses_variance and run.stage == 2 and epoch >= w.variance_from_epoch:
         radii = batch["skeleton_radii"] if w.variance_uses_radii else None
-        terms["variance"] = w.variance * (losses.variance_loss(outputs["coarse"], batch["skeleton"], radii)
-                                          + losses.variance_loss(outputs["dense"], batch["skeleton"], radii))
+        reach = w.surface_reach if w.variance_near_only else None
+        terms["variance"] = w.variance * sum(losses.variance_loss(points, batch["skeleton"], radii, reach)
+                                             for points in (outputs["coarse"], outputs["dense"]))
     if w.surface > 0 and run.stage == 2:
         terms["surface"] = w.surface * sum(
             losses.surface_loss(points, batch["skeleton"], batch["skeleton_radii"], w.surface_reach)

@@ -256,6 +256,61 @@ def test_variance_positive_for_noisy_points_and_batch_independent():
     assert p.grad.abs().sum() > 0
 
 
+def _masked_variance_reference(offsets, near):
+    """Brute force: the population variance of the near offsets of each sample, 0 with none; batch mean."""
+    values = [np.var(o[m]) if m.any() else 0.0 for o, m in zip(offsets, near)]
+    return float(np.mean(values))
+
+
+def test_variance_near_only_matches_a_masked_numpy_variance():
+    from training import ops
+
+    points, skeleton, radii = _branch(lambda t: 0.06 - 0.04 * t, noise=0.01, seed=4)
+    far = (skeleton + 1.0).expand(1, -1, -1)
+    batch = torch.cat([points, points[:, ::2].repeat(1, 2, 1)]), torch.cat([skeleton, far]), _twice(radii)
+    offsets, near = ops.surface_offsets(*batch, 1.5)
+    expected = _masked_variance_reference(offsets.numpy(), near.numpy())
+    assert near[0].any() and not near[1].any()  # the second sample adds 0, not nan
+    assert losses.variance_loss(*batch, reach=1.5).item() == pytest.approx(expected, rel=1e-5)
+    with pytest.raises(ValueError, match="skeleton_radii"):
+        losses.variance_loss(points, skeleton, reach=1.5)
+
+
+def test_variance_near_only_ignores_sub_branches_and_draws_a_blob_into_one_shell():
+    points, skeleton, radii = _branch(lambda t: np.full_like(t, 0.02))
+    axis = (skeleton[0, -1] - skeleton[0, 0]) / torch.linalg.norm(skeleton[0, -1] - skeleton[0, 0])
+    side = torch.linalg.cross(axis, torch.tensor([1.0, 0.0, 0.0]))
+    side = side / torch.linalg.norm(side)
+    sub_branch = (skeleton[0, 10:40, None] + 0.06 * side + 0.01 * torch.randn(30, 8, 3,
+                  generator=torch.Generator().manual_seed(5))).reshape(-1, 3)  # 2-4 radii off the axis
+    with_sub = torch.cat([points[0], sub_branch]).unsqueeze(0)
+    assert losses.variance_loss(with_sub, skeleton, radii, reach=1.5).item() < 1e-10
+    assert losses.variance_loss(with_sub, skeleton, radii).item() > 1e-4  # the paper's form counts them
+    # Over every point the sub-branch raises the mean distance and pushes the surface outward;
+    # near-only gives the surface no push (a shell at one radius is already its minimum).
+    p = with_sub.clone().requires_grad_(True)
+    losses.variance_loss(p, skeleton, radii).backward()
+    foot = skeleton[0].repeat_interleave(24, dim=0)
+    outward = points[0] - foot
+    assert ((p.grad[0, : len(foot)] * outward).sum(1) < 0).all()
+    # A blob: rings alternately at 0.6 and 1.3 radii. Descending moves the inner out, the outer in.
+    scale = torch.where(torch.arange(len(foot)) % 2 == 0, 0.6, 1.3).unsqueeze(1)
+    blob = (foot + scale * outward).unsqueeze(0).requires_grad_(True)
+    value = losses.variance_loss(blob, skeleton, radii, reach=1.5)
+    assert value.item() == pytest.approx(np.var([0.6 * 0.02, 1.3 * 0.02]), rel=1e-4)
+    value.backward()
+    radial = (blob.grad[0] * outward).sum(1)
+    assert (radial[scale[:, 0] < 1] < 0).all() and (radial[scale[:, 0] > 1] > 0).all()
+
+
+def test_variance_near_only_needs_the_radii_form_in_a_config():
+    from training.config import ConfigError, config_from_dict
+
+    with pytest.raises(ConfigError, match="variance_near_only"):
+        config_from_dict({"loss": {"variance_near_only": True, "variance_uses_radii": False}}, "bad.toml")
+    assert config_from_dict({"loss": {"variance_near_only": True}}, "good.toml").loss.variance_near_only
+
+
 # --------------------------------------------------------------------------- surface
 
 def _between_rings(radius, count=50, ring=24):
