@@ -63,7 +63,7 @@ class LossSettings:
     variance_uses_radii: bool = True  # variance of distance minus radius: 0 for a correct tapered branch
     # Not in the paper: the variance over the points within surface_reach radii of the true axis only
     # (needs variance_uses_radii). Over every point, sub-branch points push the branch's own surface
-    # outward (docs/training.md, the gradient probe).
+    # outward (docs/training.md: what pushes the points off the surface; run 12).
     variance_near_only: bool = False
     # Stage 2, any variant: mean |distance to the true axis - radius| of the coarse and dense points
     # within surface_reach radii of it. Not in the paper (0 keeps it off): its variance term is blind

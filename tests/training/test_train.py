@@ -61,6 +61,28 @@ def test_every_loss_term_gives_the_completion_network_a_gradient(branch_dataset)
         assert norm > 0, f"{name} gives the completion network no gradient"
 
 
+def test_variance_near_only_replaces_the_variance_term_in_training(branch_dataset):
+    from training import losses
+
+    torch.manual_seed(2)
+    config = tiny("joint-gsv")
+    near_only = replace(config, loss=replace(config.loss, variance_near_only=True))
+    run = build_run(near_only, 2, torch.device("cpu"))
+    dataset = BranchDataset(branch_dataset, "train", config.model.input_points, augment=False, seed=0)
+    batch = collate([dataset[0], dataset[1]])
+    run.model.train()
+    outputs = run.model(batch["partial"], batch["complete"])
+    term = generator_losses(outputs, batch, run, epoch=0)["variance"]
+    w = near_only.loss
+    expected = w.variance * sum(losses.variance_loss(outputs[k], batch["skeleton"], batch["skeleton_radii"],
+                                                     w.surface_reach) for k in ("coarse", "dense"))
+    assert float(term) == pytest.approx(float(expected), rel=1e-6)
+    run.config = config  # the paper's form on the same outputs is a different number
+    assert float(generator_losses(outputs, batch, run, epoch=0)["variance"]) != pytest.approx(float(term), rel=1e-3)
+    grads = torch.autograd.grad(term, [p for p in run.model.parameters() if p.requires_grad], allow_unused=True)
+    assert sum(float(g.abs().sum()) for g in grads if g is not None) > 0
+
+
 def test_resume_continues_exactly_where_it_stopped(branch_dataset, tmp_path):
     config = tiny("joint-gs")
     straight = train(config, branch_dataset, tmp_path / "straight", epochs=2, progress=False)
