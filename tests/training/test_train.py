@@ -76,9 +76,9 @@ def test_variance_near_only_replaces_the_variance_term_in_training(branch_datase
     w = near_only.loss
     expected = w.variance * sum(losses.variance_loss(outputs[k], batch["skeleton"], batch["skeleton_radii"],
                                                      w.surface_reach) for k in ("coarse", "dense"))
-    assert float(term) == pytest.approx(float(expected), rel=1e-6)
+    assert term.item() == pytest.approx(expected.item(), rel=1e-6)
     run.config = config  # the paper's form on the same outputs is a different number
-    assert float(generator_losses(outputs, batch, run, epoch=0)["variance"]) != pytest.approx(float(term), rel=1e-3)
+    assert generator_losses(outputs, batch, run, epoch=0)["variance"].item() != pytest.approx(term.item(), rel=1e-3)
     grads = torch.autograd.grad(term, [p for p in run.model.parameters() if p.requires_grad], allow_unused=True)
     assert sum(float(g.abs().sum()) for g in grads if g is not None) > 0
 
