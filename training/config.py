@@ -52,7 +52,7 @@ class LossSettings:
     cd_dense: float = 1.0
     denoise: float = 1.0
     repulsion: float = 1.0
-    gan: float = 1.0
+    gan: float = 1.0  # 0: no discriminator is built or trained
     skeleton: float = 0.01
     variance: float = 10.0
     variance_from_epoch: int = 0  # in stage 2; stage 1 never uses the variance loss
@@ -100,7 +100,8 @@ class TrainingConfig:
 
     @property
     def uses_discriminator(self) -> bool:
-        return self.variant != "adapointr"
+        # With the adversarial weight at 0 a discriminator would train every step for a gradient nobody uses.
+        return self.variant != "adapointr" and self.loss.gan > 0
 
     @property
     def uses_variance(self) -> bool:

@@ -83,6 +83,19 @@ def test_variance_near_only_replaces_the_variance_term_in_training(branch_datase
     assert sum(float(g.abs().sum()) for g in grads if g is not None) > 0
 
 
+def test_no_adversarial_weight_builds_and_trains_no_discriminator(branch_dataset, tmp_path):
+    config = tiny("joint-gsv")
+    config = replace(config, loss=replace(config.loss, gan=0.0))
+    run = build_run(config, 2, torch.device("cpu"))
+    assert run.discriminator is None and run.discriminator_optimizer is None
+    dataset = BranchDataset(branch_dataset, "train", config.model.input_points, augment=False, seed=0)
+    logged = train_step(run, collate([dataset[0], dataset[1]]), epoch=0)
+    assert "gan" not in logged and "discriminator" not in logged and logged["variance"] > 0
+    trained = train(config, branch_dataset, tmp_path / "run", stage=2, epochs=1, progress=False)
+    assert trained.discriminator is None
+    assert "discriminator" not in torch.load(tmp_path / "run" / "last.pt", weights_only=True)
+
+
 def test_resume_continues_exactly_where_it_stopped(branch_dataset, tmp_path):
     config = tiny("joint-gs")
     straight = train(config, branch_dataset, tmp_path / "straight", epochs=2, progress=False)
