@@ -31,6 +31,7 @@ Everything is plain PyTorch with static shapes in eval mode (ONNX opset 17: top-
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields, replace
 
 import torch
@@ -72,6 +73,10 @@ class ModelConfig:
     # False: the published head, all dense points generated. True: the last input_points dense points
     # are the input itself (PoinTr's concatenation), so the head only generates what the scan lacks.
     dense_keeps_input: bool = False
+    # False: the published head, one MLP emits every offset of a query at once (nothing makes them a
+    # surface). True: PoinTr's two folds, each offset a function of the query feature and its own place on
+    # a fixed disk of dense_per_query points, so a query's points form a 2D patch (docs/training.md, run 15).
+    dense_folding: bool = False
     skeleton_points: int = 100
     skeleton_hidden: tuple[int, int] = (512, 256)
     skeleton: bool = True
@@ -486,11 +491,42 @@ class QueryDecoder(nn.Module):
 # ----------------------------------------------------------------------------- heads
 
 
+def sunflower_disk(count: int) -> torch.Tensor:
+    """count points (count, 2) spread evenly over the unit disk (Vogel's spiral): a folding seed of any size."""
+    index = torch.arange(count, dtype=torch.float32) + 0.5
+    radius = torch.sqrt(index / count)
+    angle = index * (math.pi * (3.0 - math.sqrt(5.0)))
+    return torch.stack([radius * torch.cos(angle), radius * torch.sin(angle)], dim=-1)
+
+
+class FoldingOffsets(nn.Module):
+    """PoinTr's two folds: (B, Q, D) features -> (B, Q, S, 3) offsets, each a function of the feature and a disk point.
+
+    A concatenation followed by a linear layer is written as the sum of two linear layers, so the
+    (B, Q, S, D) concatenation is never built.
+    """
+
+    def __init__(self, dim: int, hidden: int, count: int):
+        super().__init__()
+        self.register_buffer("seed", sunflower_disk(count), persistent=False)
+        self.first_feature, self.first_seed = nn.Linear(dim, hidden), nn.Linear(2, hidden, bias=False)
+        self.first = nn.Sequential(nn.GELU(), mlp([hidden, hidden, 3]))
+        self.second_feature, self.second_seed = nn.Linear(dim, hidden), nn.Linear(3, hidden, bias=False)
+        self.second = nn.Sequential(nn.GELU(), mlp([hidden, hidden, 3]))
+
+    def forward(self, feature):
+        """feature (B, Q, D) -> offsets (B, Q, S, 3)."""
+        per_query = feature.unsqueeze(2)
+        folded = self.first(self.first_feature(per_query) + self.first_seed(self.seed))
+        return self.second(self.second_feature(per_query) + self.second_seed(folded))
+
+
 class DenseHead(nn.Module):
     """S offsets per query added to its point: (B, Q, D), (B, Q, 3) -> (B, Q, S, 3).
 
     A query-global feature (lift + max over the first `normal` queries) joins each query, as in
-    AdaPoinTr's rebuild head; pooling over normal queries only keeps denoising queries out.
+    AdaPoinTr's rebuild head; pooling over normal queries only keeps denoising queries out. The
+    offsets come from one MLP (published) or from two folds of a disk (``dense_folding``).
     """
 
     def __init__(self, config: ModelConfig):
@@ -499,13 +535,17 @@ class DenseHead(nn.Module):
         self.per_query = s
         self.global_feature = GlobalFeature(d, config.global_dim)
         self.reduce = nn.Linear(config.global_dim + d + 3, d)
-        self.offsets = mlp([d, config.dense_hidden, 3 * s])
+        self.folding = config.dense_folding
+        self.offsets = (FoldingOffsets(d, config.dense_hidden, s) if self.folding
+                        else mlp([d, config.dense_hidden, 3 * s]))
 
     def forward(self, q, xyz, normal: int):
         """q (B, Q, D), xyz (B, Q, 3), normal = queries pooled for the global feature -> (B, Q, S, 3)."""
         pooled = self.global_feature(q[:, :normal]).unsqueeze(1).expand(-1, q.shape[1], -1)
         feature = self.reduce(torch.cat([pooled, q, xyz], dim=-1))
-        offsets = self.offsets(feature).reshape(q.shape[0], q.shape[1], self.per_query, 3)
+        offsets = self.offsets(feature)
+        if not self.folding:
+            offsets = offsets.reshape(q.shape[0], q.shape[1], self.per_query, 3)
         return xyz.unsqueeze(2) + offsets
 
 

@@ -100,13 +100,14 @@ def test_parity_small(tmp_path):
     assert matched < PARITY, (plain, matched)
 
 
-def test_parity_with_coarse_points_from_proxies(tmp_path):
+@pytest.mark.parametrize("option", ["coarse_from_proxies", "dense_folding"])
+def test_parity_with_a_model_option(tmp_path, option):
     from training.config import load_config, resolve_config_path
 
     tiny = resolve_config_path("tiny").read_text()
-    config = tmp_path / "tiny_proxies.toml"
-    config.write_text(tiny.replace("[model]\n", "[model]\ncoarse_from_proxies = true\n", 1))
-    assert load_config(config).model.coarse_from_proxies
+    config = tmp_path / f"tiny_{option}.toml"
+    config.write_text(tiny.replace("[model]\n", f"[model]\n{option} = true\n", 1))
+    assert getattr(load_config(config).model, option)
     checkpoint, path = export_random_model(tmp_path, str(config))
     plain, matched = parity(checkpoint, path, 2)
     assert matched < PARITY, (plain, matched)

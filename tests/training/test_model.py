@@ -178,6 +178,35 @@ def test_coarse_points_can_start_from_the_encoder_proxies():
         ModelConfig.tiny(coarse_from_proxies=True, coarse_points=ModelConfig.tiny().grouper_points[1] + 1)
 
 
+def test_sunflower_disk_covers_the_unit_disk_evenly():
+    from training.model import sunflower_disk
+
+    disk = sunflower_disk(112)
+    radius = disk.norm(dim=1)
+    assert disk.shape == (112, 2) and radius.max() < 1
+    # Equal areas hold equal counts: a quarter of the points lie within radius 1/2, half within 1/sqrt(2).
+    assert abs(int((radius < 0.5).sum()) - 28) <= 1 and abs(int((radius < 0.5 ** 0.5).sum()) - 56) <= 1
+    assert torch.cdist(disk, disk).add(torch.eye(112)).min() > 0.5 / 112 ** 0.5
+
+
+def test_folding_head_places_each_query_patch_by_its_disk():
+    config = ModelConfig.tiny(dense_folding=True)
+    model = _model(config)
+    partial = _cloud(2, config.input_points)
+    out = model.eval()(partial)
+    assert {k: tuple(v.shape) for k, v in out.items()} == _expected_shapes(config, 2)
+    out["dense"].sum().backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.dense_head.offsets.parameters())
+    patches = out["dense"].detach().reshape(2, config.queries, config.dense_per_query, 3)
+    assert patches.std(dim=2).min() > 0
+    # The disk enters only through the two seed layers: without them a query's points all coincide.
+    with torch.no_grad():
+        model.dense_head.offsets.first_seed.weight.zero_()
+        model.dense_head.offsets.second_seed.weight.zero_()
+        collapsed = model(partial)["dense"].reshape(2, config.queries, config.dense_per_query, 3)
+    assert torch.allclose(collapsed, collapsed[:, :, :1].expand_as(collapsed), atol=1e-6)
+
+
 def test_config_validation_and_round_trip():
     with pytest.raises(ValueError, match="multiple of queries"):
         ModelConfig.tiny(dense_points=500)
