@@ -535,17 +535,14 @@ class DenseHead(nn.Module):
         self.per_query = s
         self.global_feature = GlobalFeature(d, config.global_dim)
         self.reduce = nn.Linear(config.global_dim + d + 3, d)
-        self.folding = config.dense_folding
-        self.offsets = (FoldingOffsets(d, config.dense_hidden, s) if self.folding
+        self.offsets = (FoldingOffsets(d, config.dense_hidden, s) if config.dense_folding
                         else mlp([d, config.dense_hidden, 3 * s]))
 
     def forward(self, q, xyz, normal: int):
         """q (B, Q, D), xyz (B, Q, 3), normal = queries pooled for the global feature -> (B, Q, S, 3)."""
         pooled = self.global_feature(q[:, :normal]).unsqueeze(1).expand(-1, q.shape[1], -1)
         feature = self.reduce(torch.cat([pooled, q, xyz], dim=-1))
-        offsets = self.offsets(feature)
-        if not self.folding:
-            offsets = offsets.reshape(q.shape[0], q.shape[1], self.per_query, 3)
+        offsets = self.offsets(feature).reshape(q.shape[0], q.shape[1], self.per_query, 3)
         return xyz.unsqueeze(2) + offsets
 
 
