@@ -37,6 +37,7 @@ __all__ = [
     "skeleton_cd_loss",
     "variance_loss",
     "surface_loss",
+    "balance_loss",
 ]
 
 
@@ -308,6 +309,30 @@ def surface_loss(points: Tensor, skeleton: Tensor, skeleton_radii: Tensor, reach
         r = _radii("skeleton_radii", skeleton_radii, *skeleton.shape[:2])
         offset, near = ops.surface_offsets(_f32(points), _f32(skeleton), r, reach)
         return _near_mean(offset.abs(), near).mean()
+
+
+def balance_loss(points: Tensor, skeleton: Tensor, skeleton_radii: Tensor, reach: float) -> Tensor:
+    """Per sample, the RMS over near points of their centre's mean perpendicular offset from the true axis; batch mean.
+
+    ``points`` (B, N, 3) predicted, ``skeleton`` (B, S, 3) ground-truth centres, ``skeleton_radii``
+    (B, S); near as in :func:`training.ops.surface_offsets`. The points nearest one centre should
+    surround the axis there, so their mean offset is ~0; a completion that covers only the
+    scanned side has a mean offset of 2/pi of the radius toward it. Neither the variance nor the
+    surface term sees this (a half tube at the right radius scores 0 on both); the chamfer does,
+    weakly. Normalised units; a sample with no point near its axis adds 0.
+    """
+    _check_points("points", points)
+    _check_points("skeleton", skeleton)
+    with _full_precision(points):
+        r = _radii("skeleton_radii", skeleton_radii, *skeleton.shape[:2])
+        offset, index, near = ops.axis_offsets(_f32(points), _f32(skeleton), r, reach)
+        weight = near.to(offset.dtype)
+        sums = torch.zeros_like(skeleton, dtype=offset.dtype).scatter_add(
+            1, index.unsqueeze(-1).expand_as(offset), offset * weight.unsqueeze(-1))
+        counts = torch.zeros(skeleton.shape[:2], dtype=offset.dtype, device=offset.device).scatter_add(1, index, weight)
+        # sum over centres of n |mean offset|^2 is |summed offset|^2 / n
+        square = ((sums ** 2).sum(-1) / counts.clamp_min(1)).sum(1) / counts.sum(1).clamp_min(1)
+        return _safe_sqrt(square).mean()
 
 
 def _near_mean(values: Tensor, near: Tensor) -> Tensor:

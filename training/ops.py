@@ -38,6 +38,7 @@ except ImportError:  # pragma: no cover - exercised where scipy is absent
 __all__ = [
     "DEFAULT_CHUNK",
     "SEARCHES",
+    "axis_offsets",
     "ball_query",
     "ball_query_scales",
     "chamfer_distance",
@@ -402,15 +403,9 @@ def fscore(pred: Tensor, gt: Tensor, threshold: float, chunk: int | None = DEFAU
         )
 
 
-def surface_offsets(points: Tensor, centres: Tensor, radii: Tensor, reach: float) -> tuple[Tensor, Tensor]:
-    """(B, N, 3) points, (B, S, 3) skeleton centres, (B, S) radii -> (B, N) signed offset from the surface, (B, N) near.
-
-    offset = distance to the local axis - its radius (negative inside the branch), where the
-    local axis runs through a point's nearest centre toward that centre's nearest other centre
-    (a chain of centres in any order). near: the point lies within reach x that radius of the
-    axis and within one centre spacing along it (False for sub-branches, the trunk around the
-    junction and points past the ends). Differentiable in points; centres and radii are constant.
-    """
+def _axis_geometry(points: Tensor, centres: Tensor, radii: Tensor, reach: float):
+    """Shared by surface_offsets and axis_offsets: per point its perpendicular vector (B, N, 3) from the local
+    axis, that vector's length (B, N), the nearest centre's index (B, N) and radius (B, N), and near (B, N)."""
     _check_pair(points, centres, ("points", "centres"))
     if centres.shape[-1] != 3 or centres.shape[1] < 2:
         raise ValueError(f"centres must be (B, S >= 2, 3), got {tuple(centres.shape)}")
@@ -424,7 +419,28 @@ def surface_offsets(points: Tensor, centres: Tensor, radii: Tensor, reach: float
     pick = lambda t: torch.gather(t, 1, index.unsqueeze(-1).expand(-1, -1, t.shape[-1]))  # noqa: E731
     rel = points - pick(s)
     along = (rel * pick(axis)).sum(-1)
-    perp = _safe_sqrt(((rel - along.unsqueeze(-1) * pick(axis)) ** 2).sum(-1))
+    perp_vector = rel - along.unsqueeze(-1) * pick(axis)
+    perp = _safe_sqrt((perp_vector ** 2).sum(-1))
     radius = r.gather(1, index)
     near = (perp <= reach * radius) & (along.abs() <= spacing.gather(1, index))
+    return perp_vector, perp, index, radius, near
+
+
+def surface_offsets(points: Tensor, centres: Tensor, radii: Tensor, reach: float) -> tuple[Tensor, Tensor]:
+    """(B, N, 3) points, (B, S, 3) skeleton centres, (B, S) radii -> (B, N) signed offset from the surface, (B, N) near.
+
+    offset = distance to the local axis - its radius (negative inside the branch), where the
+    local axis runs through a point's nearest centre toward that centre's nearest other centre
+    (a chain of centres in any order). near: the point lies within reach x that radius of the
+    axis and within one centre spacing along it (False for sub-branches, the trunk around the
+    junction and points past the ends). Differentiable in points; centres and radii are constant.
+    """
+    _, perp, _, radius, near = _axis_geometry(points, centres, radii, reach)
     return perp - radius, near
+
+
+def axis_offsets(points: Tensor, centres: Tensor, radii: Tensor, reach: float) -> tuple[Tensor, Tensor, Tensor]:
+    """(B, N, 3) points, (B, S, 3) centres, (B, S) radii -> (B, N, 3) perpendicular vector from the local axis,
+    (B, N) index of the nearest centre, (B, N) near; the axis and near as in :func:`surface_offsets`."""
+    perp_vector, _, index, _, near = _axis_geometry(points, centres, radii, reach)
+    return perp_vector, index, near

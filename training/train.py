@@ -29,7 +29,7 @@ from training.config import ConfigError, TrainingConfig, config_from_dict, load_
 
 CHECKPOINT_FORMAT = 1
 LOG_TERMS = ("cd_coarse", "cd_dense", "denoise", "repulsion", "skeleton", "gan", "variance", "discriminator",
-             "surface")
+             "surface", "balance")
 LOG_COLUMNS = ("epoch", "stage", "lr", "train_total", "train_cd_dense", "val_cd_l1_x1000", "seconds",
                *(f"train_{term}" for term in LOG_TERMS if term != "cd_dense"))
 
@@ -113,6 +113,10 @@ def generator_losses(outputs: dict, batch: dict, run: Run, epoch: int) -> dict[s
         terms["surface"] = w.surface * sum(
             losses.surface_loss(points, batch["skeleton"], batch["skeleton_radii"], w.surface_reach)
             for points in (outputs["coarse"], dense_for_cd))
+    if w.balance > 0 and run.stage == 2:
+        terms["balance"] = w.balance * sum(
+            losses.balance_loss(points, batch["skeleton"], batch["skeleton_radii"], w.surface_reach)
+            for points in (outputs["coarse"], outputs["dense"]))
     terms["total"] = sum(terms.values())
     return terms
 

@@ -9,7 +9,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from training import losses  # noqa: E402
+from training import losses, ops  # noqa: E402
 
 
 def _cloud(b, n, seed=0, scale=1.0):
@@ -364,6 +364,52 @@ def test_surface_ignores_points_off_the_branch_and_is_batch_independent():
     assert two == pytest.approx(noisy, rel=1e-6)
     far = (skeleton + 1.0).expand(1, -1, -1)  # no point near this skeleton: adds 0, not nan
     assert losses.surface_loss(points, far, radii, 1.5).item() == 0.0
+
+
+def _half_tube(points, skeleton, side):
+    """The points of a _branch cloud on one side (unit vector side (3,)) of its axis."""
+    foot = skeleton[0].repeat_interleave(points.shape[1] // skeleton.shape[1], dim=0)
+    return points[:, ((points[0] - foot) @ side) > 1e-9]
+
+
+def test_balance_zero_around_the_axis_and_two_over_pi_radii_for_half_a_tube():
+    points, skeleton, radii = _branch(lambda t: 0.06 - 0.04 * t)
+    assert losses.balance_loss(points, skeleton, radii, 1.5).item() < 1e-6
+    assert losses.variance_loss(points, skeleton, radii).item() < 1e-8
+    cylinder, cylinder_skeleton, cylinder_radii = _branch(lambda t: np.full_like(t, 0.05), ring=400)
+    axis = cylinder_skeleton[0, 1] - cylinder_skeleton[0, 0]
+    side = torch.linalg.cross(axis, torch.tensor([1.0, 0.0, 0.0]))
+    side = side / torch.linalg.norm(side)
+    half = _half_tube(cylinder, cylinder_skeleton, side)
+    # a half tube at the right radius: invisible to the variance and surface terms, 2r/pi to this one
+    assert losses.variance_loss(half, cylinder_skeleton, cylinder_radii).item() < 1e-8
+    assert losses.surface_loss(half, cylinder_skeleton, cylinder_radii, 1.5).item() < 1e-6
+    assert losses.balance_loss(half, cylinder_skeleton, cylinder_radii, 1.5).item() == pytest.approx(0.1 / np.pi, rel=0.01)
+    p = half.clone().requires_grad_(True)
+    losses.balance_loss(p, cylinder_skeleton, cylinder_radii, 1.5).backward()
+    assert ((p.grad[0] @ side) > 0).all()  # descending the loss moves every point toward the empty side
+
+
+def test_balance_brute_force_ignores_points_off_the_branch_and_is_batch_independent():
+    points, skeleton, radii = _branch(lambda t: np.full_like(t, 0.02), noise=0.004, seed=5)
+    keep = torch.rand(points.shape[1], generator=torch.Generator().manual_seed(1)) < 0.6
+    points = points[:, keep]
+    vectors, index, near = (a.numpy() for a in ops.axis_offsets(points, skeleton, radii, 1.5))
+    square, count = 0.0, near[0].sum()
+    for j in range(skeleton.shape[1]):
+        mine = near[0] & (index[0] == j)
+        if mine.any():
+            square += mine.sum() * np.sum(vectors[0][mine].mean(0) ** 2)
+    value = losses.balance_loss(points, skeleton, radii, 1.5).item()
+    assert value == pytest.approx(np.sqrt(square / count), rel=1e-4) and value > 1e-4
+    axis = (skeleton[0, -1] - skeleton[0, 0]) / torch.linalg.norm(skeleton[0, -1] - skeleton[0, 0])
+    side = torch.linalg.cross(axis, torch.tensor([1.0, 0.0, 0.0]))
+    sub_branch = skeleton[0, 20:30] + 0.07 * side / torch.linalg.norm(side)  # 3.5 radii off the axis
+    extra = torch.cat([points[0], sub_branch]).unsqueeze(0)
+    assert losses.balance_loss(extra, skeleton, radii, 1.5).item() == pytest.approx(value, rel=1e-5)
+    assert losses.balance_loss(_twice(points), _twice(skeleton), _twice(radii), 1.5).item() == pytest.approx(value, rel=1e-6)
+    far = skeleton + 1.0
+    assert losses.balance_loss(points, far, radii, 1.5).item() == 0.0
 
 
 def test_losses_stay_float32_under_autocast():

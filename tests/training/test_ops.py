@@ -456,9 +456,11 @@ def test_outputs_follow_input_device_and_dtype(device):
 
 # ---- surface offsets ---------------------------------------------------------------
 
-def np_surface_offsets(points, centres, radii, reach):
-    """One point at a time: nearest centre, its nearest other centre gives the axis."""
-    offsets, near = np.zeros(points.shape[:2]), np.zeros(points.shape[:2], dtype=bool)
+def np_axis_geometry(points, centres, radii, reach):
+    """One point at a time: nearest centre, its nearest other centre gives the axis; perpendicular vectors,
+    surface offsets, nearest centre and near."""
+    vectors, offsets = np.zeros(points.shape), np.zeros(points.shape[:2])
+    index, near = np.zeros(points.shape[:2], dtype=int), np.zeros(points.shape[:2], dtype=bool)
     for b in range(len(points)):
         for n, p in enumerate(points[b]):
             i = int(np.argmin(np.linalg.norm(centres[b] - p, axis=1)))
@@ -468,9 +470,15 @@ def np_surface_offsets(points, centres, radii, reach):
             axis = (centres[b, j] - centres[b, i]) / others[j]
             rel = p - centres[b, i]
             along = rel @ axis
-            perp = np.linalg.norm(rel - along * axis)
-            offsets[b, n] = perp - radii[b, i]
+            vectors[b, n] = rel - along * axis
+            perp = np.linalg.norm(vectors[b, n])
+            offsets[b, n], index[b, n] = perp - radii[b, i], i
             near[b, n] = perp <= reach * radii[b, i] and abs(along) <= others[j]
+    return vectors, offsets, index, near
+
+
+def np_surface_offsets(points, centres, radii, reach):
+    _, offsets, _, near = np_axis_geometry(points, centres, radii, reach)
     return offsets, near
 
 
@@ -488,6 +496,22 @@ def test_surface_offsets_match_numpy(dtype):
     np.testing.assert_allclose(offsets.numpy(), want_offsets, **tol(dtype))
     assert (near.numpy() == want_near).mean() > 0.99  # a point exactly on a cut-off may round either way
     assert 0.2 < want_near.mean() < 0.9
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_axis_offsets_match_numpy(dtype):
+    rng = np.random.default_rng(8)
+    t = np.linspace(0, 1, 30)
+    chain = np.stack([0.2 * np.sin(2 * t), 0.1 * t, t], axis=-1)[None] + 0.003 * rng.normal(size=(2, 30, 3))
+    chain = np.stack([c[rng.permutation(30)] for c in chain])
+    radii = 0.02 + 0.01 * rng.random((2, 30))
+    points = chain[:, rng.integers(0, 30, 200)] + 0.03 * rng.normal(size=(2, 200, 3))
+    f = lambda a: torch.from_numpy(a).to(dtype)  # noqa: E731
+    vectors, index, near = ops.axis_offsets(f(points), f(chain), f(radii), reach=1.5)
+    want_vectors, _, want_index, want_near = np_axis_geometry(points, chain, radii, 1.5)
+    np.testing.assert_allclose(vectors.numpy(), want_vectors, **tol(dtype))
+    assert (index.numpy() == want_index).all()
+    assert (near.numpy() == want_near).mean() > 0.99
 
 
 def test_surface_offsets_of_a_cylinder_and_a_ring_outside_it():
