@@ -70,8 +70,8 @@ class LossSettings:
     # to a surface shifted inward or outward as a whole.
     surface: float = 0.0
     surface_reach: float = SURFACE_REACH_RADII
-    # Stage 2, any variant: RMS of the mean perpendicular offset, per true-axis centre, of the coarse
-    # and dense points near it (losses.balance_loss). Not in the paper (0 keeps it off): the
+    # Stage 2, any variant: RMS of the mean perpendicular offset, per true-axis centre, of the dense
+    # points near it (losses.balance_loss). Not in the paper (0 keeps it off): the
     # completions sat toward the scanned side of the axis (docs/training.md, session 16).
     balance: float = 0.0
     # Points drawn at random (per step) from the dense output and the complete cloud for the chamfer

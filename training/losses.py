@@ -319,7 +319,8 @@ def balance_loss(points: Tensor, skeleton: Tensor, skeleton_radii: Tensor, reach
     surround the axis there, so their mean offset is ~0; a completion that covers only the
     scanned side has a mean offset of 2/pi of the radius toward it. Neither the variance nor the
     surface term sees this (a half tube at the right radius scores 0 on both); the chamfer does,
-    weakly. Normalised units; a sample with no point near its axis adds 0.
+    weakly. Meant for dense clouds: a centre with one point near it pulls that point onto the
+    axis. Normalised units; a sample with no point near its axis adds 0.
     """
     _check_points("points", points)
     _check_points("skeleton", skeleton)

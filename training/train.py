@@ -114,9 +114,9 @@ def generator_losses(outputs: dict, batch: dict, run: Run, epoch: int) -> dict[s
             losses.surface_loss(points, batch["skeleton"], batch["skeleton_radii"], w.surface_reach)
             for points in (outputs["coarse"], dense_for_cd))
     if w.balance > 0 and run.stage == 2:
-        terms["balance"] = w.balance * sum(
-            losses.balance_loss(points, batch["skeleton"], batch["skeleton_radii"], w.surface_reach)
-            for points in (outputs["coarse"], outputs["dense"]))
+        # The dense output only: a few coarse points per centre would be pulled onto the axis.
+        terms["balance"] = w.balance * losses.balance_loss(outputs["dense"], batch["skeleton"], batch["skeleton_radii"],
+                                                           w.surface_reach)
     terms["total"] = sum(terms.values())
     return terms
 
