@@ -46,7 +46,7 @@ class TrainSettings:
 @dataclass(frozen=True)
 class LossSettings:
     """Weights of L_J = cd_coarse CD(coarse) + cd_dense CD(dense) + denoise + repulsion L_R + gan L_G + skeleton L_S
-    + variance L_V + surface, and how many points the chamfer and repulsion terms see."""
+    + variance L_V + surface + balance, and how many points the chamfer and repulsion terms see."""
 
     cd_coarse: float = 1.0
     cd_dense: float = 1.0
@@ -71,8 +71,9 @@ class LossSettings:
     surface: float = 0.0
     surface_reach: float = SURFACE_REACH_RADII
     # Stage 2, any variant: RMS of the mean perpendicular offset, per true-axis centre, of the dense
-    # points near it (losses.balance_loss). Not in the paper (0 keeps it off): the
-    # completions sat toward the scanned side of the axis (docs/training.md, session 16).
+    # points near it (losses.balance_loss). Not in the paper (0 keeps it off): the completions sit
+    # toward the scanned side of the axis, but at 2 (run 18, docs/training.md) they sat further
+    # toward it and every trait measured worse.
     balance: float = 0.0
     # Points drawn at random (per step) from the dense output and the complete cloud for the chamfer
     # and repulsion terms; 0 = all. Chamfer on 16384 x 16384 is most of a CPU step.
