@@ -403,9 +403,9 @@ def fscore(pred: Tensor, gt: Tensor, threshold: float, chunk: int | None = DEFAU
         )
 
 
-def _axis_geometry(points: Tensor, centres: Tensor, radii: Tensor, reach: float):
-    """Shared by surface_offsets and axis_offsets: per point its perpendicular vector (B, N, 3) from the local
-    axis, that vector's length (B, N), the nearest centre's index (B, N) and radius (B, N), and near (B, N)."""
+def axis_offsets(points: Tensor, centres: Tensor, radii: Tensor, reach: float) -> tuple[Tensor, Tensor, Tensor]:
+    """(B, N, 3) points, (B, S, 3) centres, (B, S) radii -> (B, N, 3) perpendicular vector from the local axis,
+    (B, N) index of the nearest centre, (B, N) near; the axis and near as in :func:`surface_offsets`."""
     _check_pair(points, centres, ("points", "centres"))
     if centres.shape[-1] != 3 or centres.shape[1] < 2:
         raise ValueError(f"centres must be (B, S >= 2, 3), got {tuple(centres.shape)}")
@@ -420,10 +420,9 @@ def _axis_geometry(points: Tensor, centres: Tensor, radii: Tensor, reach: float)
     rel = points - pick(s)
     along = (rel * pick(axis)).sum(-1)
     perp_vector = rel - along.unsqueeze(-1) * pick(axis)
-    perp = _safe_sqrt((perp_vector ** 2).sum(-1))
     radius = r.gather(1, index)
-    near = (perp <= reach * radius) & (along.abs() <= spacing.gather(1, index))
-    return perp_vector, perp, index, radius, near
+    near = (_safe_sqrt((perp_vector ** 2).sum(-1)) <= reach * radius) & (along.abs() <= spacing.gather(1, index))
+    return perp_vector, index, near
 
 
 def surface_offsets(points: Tensor, centres: Tensor, radii: Tensor, reach: float) -> tuple[Tensor, Tensor]:
@@ -435,12 +434,5 @@ def surface_offsets(points: Tensor, centres: Tensor, radii: Tensor, reach: float
     axis and within one centre spacing along it (False for sub-branches, the trunk around the
     junction and points past the ends). Differentiable in points; centres and radii are constant.
     """
-    _, perp, _, radius, near = _axis_geometry(points, centres, radii, reach)
-    return perp - radius, near
-
-
-def axis_offsets(points: Tensor, centres: Tensor, radii: Tensor, reach: float) -> tuple[Tensor, Tensor, Tensor]:
-    """(B, N, 3) points, (B, S, 3) centres, (B, S) radii -> (B, N, 3) perpendicular vector from the local axis,
-    (B, N) index of the nearest centre, (B, N) near; the axis and near as in :func:`surface_offsets`."""
-    perp_vector, _, index, _, near = _axis_geometry(points, centres, radii, reach)
-    return perp_vector, index, near
+    perp_vector, index, near = axis_offsets(points, centres, radii, reach)
+    return _safe_sqrt((perp_vector ** 2).sum(-1)) - radii.detach().gather(1, index), near
