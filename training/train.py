@@ -99,7 +99,8 @@ def generator_losses(outputs: dict, batch: dict, run: Run, epoch: int) -> dict[s
             terms["skeleton"] = w.skeleton * losses.skeleton_sampling_loss(
                 outputs["skeleton"], outputs["skeleton_radii"], complete)
         else:
-            terms["skeleton"] = w.skeleton * losses.skeleton_cd_loss(outputs["skeleton"], batch["skeleton"])
+            radii = (outputs["skeleton_radii"], batch["skeleton_radii"]) if w.skeleton_radii else (None, None)
+            terms["skeleton"] = w.skeleton * losses.skeleton_cd_loss(outputs["skeleton"], batch["skeleton"], *radii)
     if run.discriminator is not None and epoch >= w.gan_from_epoch:
         # Not detached: the adversarial gradient must reach the completion network (a published defect).
         fake = random_subset(outputs["dense"], w.gan_points)

@@ -84,6 +84,28 @@ def test_variance_near_only_replaces_the_variance_term_in_training(branch_datase
     assert sum(float(g.abs().sum()) for g in grads if g is not None) > 0
 
 
+def test_stage_two_skeleton_term_supervises_the_radii(branch_dataset):
+    from training import losses
+
+    torch.manual_seed(3)
+    config = tiny("joint-gsv")
+    run = build_run(config, 2, torch.device("cpu"))
+    dataset = BranchDataset(branch_dataset, "train", config.model.input_points, augment=False, seed=0)
+    batch = collate([dataset[0], dataset[1]])
+    run.model.train()
+    outputs = run.model(batch["partial"], batch["complete"])
+    term = generator_losses(outputs, batch, run, epoch=0)["skeleton"]
+    centres_only = config.loss.skeleton * losses.skeleton_cd_loss(outputs["skeleton"], batch["skeleton"])
+    with_radii = config.loss.skeleton * losses.skeleton_cd_loss(outputs["skeleton"], batch["skeleton"],
+                                                                 outputs["skeleton_radii"], batch["skeleton_radii"])
+    assert term.item() == pytest.approx(with_radii.item(), rel=1e-6)
+    assert term.item() > centres_only.item() * (1 + 1e-3)
+    (radius_gradient,) = torch.autograd.grad(term, outputs["skeleton_radii"], retain_graph=True)
+    assert float(radius_gradient.abs().sum()) > 0
+    run.config = replace(config, loss=replace(config.loss, skeleton_radii=False))
+    assert generator_losses(outputs, batch, run, epoch=0)["skeleton"].item() == pytest.approx(centres_only.item(), rel=1e-6)
+
+
 def test_no_adversarial_weight_builds_and_trains_no_discriminator(branch_dataset, tmp_path):
     config = tiny("joint-gsv")
     config = replace(config, loss=replace(config.loss, gan=0.0))
