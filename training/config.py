@@ -56,7 +56,7 @@ class LossSettings:
     skeleton: float = 0.01
     # Stage 2: the skeleton term also matches each skeleton radius to its nearest true counterpart's, as the
     # published code does. Runs 1-18 (docs/training.md) trained the centres only, so their radii were never
-    # supervised (run 3: 9.6 mm off on validation); false reproduces them.
+    # supervised (run 3: 9.6 mm off on validation; runs 19-20 with it, 3.4-4.6); false reproduces them.
     skeleton_radii: bool = True
     variance: float = 10.0
     variance_from_epoch: int = 0  # in stage 2; stage 1 never uses the variance loss

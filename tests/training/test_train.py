@@ -24,6 +24,15 @@ def tiny(variant: str = "joint-gsv", **train_settings):
     return replace(config, train=replace(config.train, **train_settings)) if train_settings else config
 
 
+def stage_two_outputs(config, data):
+    """A stage-2 run of config, a batch of the first two training samples, and its training-mode outputs."""
+    run = build_run(config, 2, torch.device("cpu"))
+    dataset = BranchDataset(data, "train", config.model.input_points, augment=False, seed=0)
+    batch = collate([dataset[0], dataset[1]])
+    run.model.train()
+    return run, batch, run.model(batch["partial"], batch["complete"])
+
+
 def test_tiny_model_overfits_one_branch_on_cpu(branch_dataset):
     torch.manual_seed(0)
     config = tiny("adapointr", lr=3e-3)
@@ -45,11 +54,7 @@ def test_every_loss_term_gives_the_completion_network_a_gradient(branch_dataset)
     torch.manual_seed(1)
     config = tiny("joint-gsv")
     config = replace(config, loss=replace(config.loss, surface=1.0, balance=1.0))
-    run = build_run(config, 2, torch.device("cpu"))
-    dataset = BranchDataset(branch_dataset, "train", config.model.input_points, augment=False, seed=0)
-    batch = collate([dataset[0], dataset[1]])
-    run.model.train()
-    outputs = run.model(batch["partial"], batch["complete"])
+    run, batch, outputs = stage_two_outputs(config, branch_dataset)
     terms = generator_losses(outputs, batch, run, epoch=0)
     assert {"cd_coarse", "cd_dense", "denoise", "repulsion", "skeleton", "gan", "variance", "surface",
             "balance"} <= set(terms)
@@ -68,11 +73,7 @@ def test_variance_near_only_replaces_the_variance_term_in_training(branch_datase
     torch.manual_seed(2)
     config = tiny("joint-gsv")
     near_only = replace(config, loss=replace(config.loss, variance_near_only=True))
-    run = build_run(near_only, 2, torch.device("cpu"))
-    dataset = BranchDataset(branch_dataset, "train", config.model.input_points, augment=False, seed=0)
-    batch = collate([dataset[0], dataset[1]])
-    run.model.train()
-    outputs = run.model(batch["partial"], batch["complete"])
+    run, batch, outputs = stage_two_outputs(near_only, branch_dataset)
     term = generator_losses(outputs, batch, run, epoch=0)["variance"]
     w = near_only.loss
     expected = w.variance * sum(losses.variance_loss(outputs[k], batch["skeleton"], batch["skeleton_radii"],
@@ -89,11 +90,7 @@ def test_stage_two_skeleton_term_supervises_the_radii(branch_dataset):
 
     torch.manual_seed(3)
     config = tiny("joint-gsv")
-    run = build_run(config, 2, torch.device("cpu"))
-    dataset = BranchDataset(branch_dataset, "train", config.model.input_points, augment=False, seed=0)
-    batch = collate([dataset[0], dataset[1]])
-    run.model.train()
-    outputs = run.model(batch["partial"], batch["complete"])
+    run, batch, outputs = stage_two_outputs(config, branch_dataset)
     term = generator_losses(outputs, batch, run, epoch=0)["skeleton"]
     centres_only = config.loss.skeleton * losses.skeleton_cd_loss(outputs["skeleton"], batch["skeleton"])
     with_radii = config.loss.skeleton * losses.skeleton_cd_loss(outputs["skeleton"], batch["skeleton"],
