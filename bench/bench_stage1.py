@@ -47,13 +47,13 @@ def _test_cd_l1_mm(checkpoint: Path, data: Path, split: str = "test", batch_size
     import torch
 
     from training import ops
-    from training.config import config_from_dict
+    from training.config import config_from_checkpoint
     from training.data import BranchDataset, collate
     from training.model import BranchCompletionModel
     from training.train import load_weights, read_checkpoint
 
     state = read_checkpoint(checkpoint)
-    config = config_from_dict({k: v for k, v in state["config"].items() if k != "source"}, state["config"]["source"])
+    config = config_from_checkpoint(state["config"], str(checkpoint))
     model = BranchCompletionModel(config.model)
     load_weights(model, state["model"], str(checkpoint))
     model.eval()

@@ -96,7 +96,7 @@ def _data_folder(state: dict, data: Path | None) -> Path | None:
 
 def load_model(checkpoint: Path):
     """(TrainingConfig, BranchCompletionModel in eval mode, checkpoint state) from a checkpoint, loaded strictly."""
-    from training.config import config_from_dict
+    from training.config import config_from_checkpoint
     from training.model import BranchCompletionModel
     from training.train import read_checkpoint, load_weights
 
@@ -104,7 +104,7 @@ def load_model(checkpoint: Path):
     saved = state.get("config")
     if not isinstance(saved, dict):
         raise ExportError(f"{checkpoint}: the checkpoint holds no training config")
-    config = config_from_dict({k: v for k, v in saved.items() if k != "source"}, str(saved.get("source", checkpoint)))
+    config = config_from_checkpoint(saved, str(checkpoint))
     model = BranchCompletionModel(config.model)
     load_weights(model, state["model"], str(checkpoint))
     return config, model.eval(), state

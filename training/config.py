@@ -171,6 +171,18 @@ def config_from_dict(document: dict, source: str, variant: str | None = None) ->
     )
 
 
+# A setting whose default changed: a checkpoint saved before its key existed was trained with the old value.
+_VALUE_BEFORE_THE_KEY = {"loss": {"skeleton_radii": False}}
+
+
+def config_from_checkpoint(saved: dict, source: str = "checkpoint") -> TrainingConfig:
+    """The TrainingConfig a checkpoint's saved to_dict() describes; a key it predates takes the value it trained with."""
+    document = {k: v for k, v in saved.items() if k != "source"}
+    for section, values in _VALUE_BEFORE_THE_KEY.items():
+        document[section] = {**values, **document.get(section, {})}
+    return config_from_dict(document, str(saved.get("source", source)))
+
+
 def _section(cls, values: dict, name: str, source: str):
     names = {f.name for f in fields(cls)}
     unknown = sorted(set(values) - names)

@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 
 from training import ops
-from training.config import SURFACE_REACH_RADII, ConfigError, config_from_dict
+from training.config import SURFACE_REACH_RADII, ConfigError, config_from_checkpoint
 
 FSCORE_THRESHOLD_M = 0.01  # 1 cm: the scale of a branch diameter error that changes a pruning decision
 
@@ -36,8 +36,7 @@ def evaluate(checkpoint: Path, data: Path, split: str, batch_size: int = 8) -> d
     from training.train import load_weights, read_checkpoint
 
     state = read_checkpoint(checkpoint)
-    saved = state["config"]
-    config = config_from_dict({k: v for k, v in saved.items() if k != "source"}, saved["source"])
+    config = config_from_checkpoint(state["config"], str(checkpoint))
     model = BranchCompletionModel(config.model)
     load_weights(model, state["model"], str(checkpoint))
     model.eval()

@@ -25,7 +25,7 @@ from torch import nn
 from torch.utils.data import DataLoader, DistributedSampler
 
 from training import losses
-from training.config import ConfigError, TrainingConfig, config_from_dict, load_config
+from training.config import ConfigError, TrainingConfig, config_from_checkpoint, load_config
 
 CHECKPOINT_FORMAT = 1
 LOG_TERMS = ("cd_coarse", "cd_dense", "denoise", "repulsion", "skeleton", "gan", "variance", "discriminator",
@@ -445,8 +445,8 @@ def require_same_config(given: TrainingConfig, saved: dict, source: Path) -> Non
     A resumed run continues exactly, so a changed setting is an error rather than silently
     mixed into a run trained without it (to change one, start a new run with --init).
     """
-    # Rebuilt, not compared raw: a checkpoint older than a setting holds no key for it, and means its default.
-    own = config_from_dict({k: v for k, v in saved.items() if k != "source"}, saved["source"])
+    # Rebuilt, not compared raw: a checkpoint older than a setting holds no key for it.
+    own = config_from_checkpoint(saved, str(source))
     ours, theirs = (_flat({k: v for k, v in c.to_dict().items() if k != "source"}) for c in (given, own))
     differ = sorted(k for k in ours if ours[k] != theirs[k])
     if differ:

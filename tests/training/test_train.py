@@ -146,6 +146,23 @@ def test_resume_refuses_a_changed_config_and_names_the_keys(branch_dataset, tmp_
     assert [r["epoch"] for r in csv.DictReader(open(out / "log.csv"))] == ["0", "1"]
 
 
+def test_a_checkpoint_older_than_skeleton_radii_resumes_without_them(branch_dataset, tmp_path, capsys):
+    """A run saved before the key existed trained the centres only: resuming it as today's default is refused."""
+    from training.config import resolve_config_path
+
+    out = tmp_path / "run"
+    common = ["--data", str(branch_dataset), "--out", str(out), "--no-progress", "--stage", "2"]
+    assert main(["--config", "tiny", "--epochs", "1", *common]) == 0
+    state = torch.load(out / "last.pt", weights_only=True)
+    del state["config"]["loss"]["skeleton_radii"]
+    torch.save(state, out / "last.pt")
+    assert main(["--config", "tiny", "--resume", "--epochs", "2", *common]) == 1
+    assert "loss.skeleton_radii: run False, given True" in capsys.readouterr().err
+    older = tmp_path / "tiny_old.toml"
+    older.write_text(resolve_config_path("tiny").read_text().replace("[loss]", "[loss]\nskeleton_radii = false"))
+    assert main(["--config", str(older), "--resume", "--epochs", "2", *common]) == 0
+
+
 def test_the_adversarial_term_waits_for_its_epoch_and_the_log_has_every_term(branch_dataset, tmp_path):
     config = tiny("joint-gsv")
     config = replace(config, loss=replace(config.loss, gan_from_epoch=1, gan_points=256))
