@@ -18,6 +18,13 @@ What happens to a cloud (the same rules as training, DESIGN 4.3):
    (the partial alone), run, and the outputs inverted to metres (radii scaled only). Outputs are
    float64, since an input frame may lie far from the origin (georeferenced scans).
 
+``mirror`` = (sx, sy) completes the cloud mirrored in x and / or y (signs of :data:`MIRRORS`, the
+group training's augmentation draws from; z, up, is never flipped) and mirrors the outputs back.
+The model is not mirror-symmetric, so the four mirrors give four different completions of one
+scan; :meth:`BranchCompleter.complete_mirrored` returns all four, and the median of their traits
+(``real2sim.traits.median_traits``) is how the Sim2Real report and the Blender extension read a
+completion (:class:`CompletionReading`).
+
 On load the model is checked against what this runtime understands (:class:`ModelCompatibilityError`
 says why not): the metadata written by ``onnx_export.export`` is present, its format version is one
 of :data:`SUPPORTED_FORMAT_VERSIONS`, its normalisation is this library's, and the recorded point
@@ -40,7 +47,7 @@ from real2sim.sampling import resample_indices
 __all__ = [
     "BranchCompleter", "BranchCompletion", "InvalidPointsError", "ModelCompatibilityError", "FORMAT_VERSION",
     "SUPPORTED_FORMAT_VERSIONS", "MIN_POINTS", "INPUT_NAME", "OUTPUT_NAMES", "META", "REQUIRED_METADATA",
-    "default_model_path",
+    "MIRRORS", "CompletionReading", "default_model_path",
 ]
 
 FORMAT_VERSION = 1  # of the exported graph's interface and metadata; bump when either changes
@@ -49,6 +56,9 @@ MIN_POINTS = 16  # fewer points say nothing about a branch's shape; also the sma
 INPUT_NAME = "partial"
 OUTPUT_NAMES = ("coarse", "dense", "skeleton", "skeleton_radii")  # the last two only with the skeleton branch
 DEFAULT_BATCH = 16
+# (x sign, y sign): the identity first. The bounding-box centre and radius of the normalisation
+# mirror with the cloud, so a flip of the normalised input is a flip of the metres.
+MIRRORS = ((1, 1), (-1, 1), (1, -1), (-1, -1))
 
 # metadata_props keys (written by onnx_export.export, read here: one definition of both sides)
 META = {
@@ -97,6 +107,19 @@ class BranchCompletion:
     skeleton: np.ndarray | None
     skeleton_radii: np.ndarray | None
     normalization: Normalization
+
+
+@dataclass(frozen=True)
+class CompletionReading:
+    """How a completed branch is measured: the median of the traits of its first ``mirrors`` of MIRRORS (1: alone)."""
+
+    # 4 read best of 1-4 on validation at both seeds measured: 0.86x and 0.94x the scan's diameter error
+    # where it measures, against 1.07x and 1.33x for the unmirrored completion (docs/training.md, session 18).
+    mirrors: int = 4
+
+    def __post_init__(self) -> None:
+        if not 1 <= int(self.mirrors) <= len(MIRRORS):
+            raise ValueError(f"mirrors must be 1 to {len(MIRRORS)}, got {self.mirrors}")
 
 
 def _require(condition: bool, path, reason: str) -> None:
@@ -222,18 +245,28 @@ class BranchCompleter:
         names = [o.name for o in self.session.get_outputs() if o.name in OUTPUT_NAMES]
         return dict(zip(names, self.session.run(names, {INPUT_NAME: partial})))
 
-    def complete(self, points_m, seed: int = 0) -> BranchCompletion:
+    def complete(self, points_m, seed: int = 0, mirror: tuple[int, int] = MIRRORS[0]) -> BranchCompletion:
         """Complete one partial branch (N, 3) in metres; outputs in metres in the same frame."""
-        return self.complete_many([points_m], seed=seed)[0]
+        return self.complete_many([points_m], seed=seed, mirror=mirror)[0]
 
-    def complete_many(self, clouds: Sequence, seed: int = 0, batch_size: int = DEFAULT_BATCH) -> list[BranchCompletion]:
+    def complete_mirrored(self, points_m, seed: int = 0, mirrors: int = len(MIRRORS)) -> list[BranchCompletion]:
+        """The completions of one partial branch (N, 3) metres under the first ``mirrors`` of :data:`MIRRORS`."""
+        CompletionReading(mirrors)  # the one check of the count
+        return [self.complete(points_m, seed=seed, mirror=mirror) for mirror in MIRRORS[:mirrors]]
+
+    def complete_many(self, clouds: Sequence, seed: int = 0, batch_size: int = DEFAULT_BATCH,
+                      mirror: tuple[int, int] = MIRRORS[0]) -> list[BranchCompletion]:
         """Complete several clouds (each (N_i, 3) metres), batch_size of them per run; one result per cloud.
 
-        Each cloud is resampled with the same seed, so its result equals ``complete(cloud)``.
+        Each cloud is resampled with the same seed and mirrored with the same mirror (one of
+        :data:`MIRRORS`), so its result equals ``complete(cloud, seed, mirror)``.
         A bad cloud is refused before anything runs, its position in the list named.
         """
         if int(batch_size) < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if tuple(mirror) not in MIRRORS:
+            raise ValueError(f"mirror must be one of {MIRRORS}, got {mirror!r}")
+        signs = np.array([mirror[0], mirror[1], 1], dtype=np.float32)
         prepared = []
         for position, cloud in enumerate(clouds):
             try:
@@ -243,9 +276,9 @@ class BranchCompleter:
         results: list[BranchCompletion] = []
         for start in range(0, len(prepared), int(batch_size)):
             chunk = prepared[start:start + int(batch_size)]
-            outputs = self.run_normalised(np.stack([p for p, _ in chunk]))
+            outputs = self.run_normalised(np.stack([p for p, _ in chunk]) * signs)
             for row, (_, norm) in enumerate(chunk):
-                back = lambda name: norm.invert(outputs[name][row].astype(np.float64))  # noqa: E731
+                back = lambda name: norm.invert(outputs[name][row].astype(np.float64) * signs)  # noqa: E731
                 results.append(BranchCompletion(
                     dense=back("dense"), coarse=back("coarse"),
                     skeleton=back("skeleton") if self.has_skeleton else None,

@@ -16,7 +16,7 @@ ort = pytest.importorskip("onnxruntime")
 torch = pytest.importorskip("torch")
 
 from onnx_export.export import ExportError, export_checkpoint, load_model, main, training_data_fingerprint  # noqa: E402
-from onnx_export.runtime import (META, MIN_POINTS, BranchCompleter, InvalidPointsError,  # noqa: E402
+from onnx_export.runtime import (META, MIN_POINTS, MIRRORS, BranchCompleter, InvalidPointsError,  # noqa: E402
                                  ModelCompatibilityError)
 from real2sim.normalization import NORMALIZATION_METHOD, normalization_from_partial  # noqa: E402
 from real2sim.sampling import resample_indices  # noqa: E402
@@ -285,6 +285,27 @@ def test_complete_many_batches_like_single_calls(tiny_export):
         assert np.abs(result.dense - single.dense).max() < 1e-5
         assert np.abs(result.skeleton_radii - single.skeleton_radii).max() < 1e-6
     assert completer.complete_many([]) == []
+
+
+def test_a_mirrored_completion_is_the_mirrored_cloud_completed_and_mirrored_back(tiny_export):
+    completer = BranchCompleter(tiny_export[1], threads=1)
+    cloud = branch_cloud(700, offset=(3.0, -2.0, 1.0))  # away from the origin: the mirror is the cloud's own
+    identity, *others = completer.complete_mirrored(cloud)
+    assert np.array_equal(identity.dense, completer.complete(cloud).dense)
+    for (sx, sy), result in zip(MIRRORS[1:], others):
+        signs = np.array([sx, sy, 1.0])
+        by_hand = completer.complete(cloud * signs)
+        assert np.abs(result.dense - by_hand.dense * signs).max() < 1e-5
+        assert np.abs(result.skeleton - by_hand.skeleton * signs).max() < 1e-5
+        assert np.abs(result.skeleton_radii - by_hand.skeleton_radii).max() < 1e-7
+        # in the input's frame, around the same cloud, yet not the identity's completion: the
+        # network is not mirror-symmetric, which is what makes the four worth a median
+        assert np.abs(result.dense.mean(axis=0) - identity.dense.mean(axis=0)).max() < 0.1
+        assert np.abs(result.dense - identity.dense).max() > 1e-3
+    many = completer.complete_many([cloud, cloud + 1.0], mirror=MIRRORS[3])
+    assert np.abs(many[0].dense - others[2].dense).max() < 1e-5
+    with pytest.raises(ValueError, match="mirror must be one of"):
+        completer.complete(cloud, mirror=(1, 0))
 
 
 def test_a_copied_model_loads(tiny_export, tmp_path):
