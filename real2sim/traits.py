@@ -58,6 +58,7 @@ __all__ = [
     "estimate_skeleton",
     "density_filter",
     "measure_branch",
+    "median_traits",
     "trunk_diameter_mm",
     "ids_from_path",
     "write_traits_csv",
@@ -830,6 +831,38 @@ def scan_first(scan: BranchTraits, measure_completion) -> BranchTraits:
     measure_completion () -> BranchTraits is called only when the scan leaves a gap.
     """
     return scan if not scan.unmeasured() else fill_unmeasured(scan, measure_completion())
+
+
+def median_traits(readings, source: str = "readings") -> BranchTraits:
+    """One branch's traits from several readings of it: each trait the median of the readings that measure it.
+
+    readings: BranchTraits of the same branch (e.g. its completions under the four mirrors of
+    ``onnx_export.runtime.MIRRORS``), not changed. The geometry (junction, direction, polyline,
+    radii) is that of the reading whose diameter lies nearest the median diameter, so a drawn
+    skeleton belongs to the reported number. ``method[trait]`` says how many readings it is the
+    median of; a trait no reading measures keeps their reasons.
+    """
+    readings = list(readings)
+    if not readings:
+        raise ValueError("median_traits needs at least one reading")
+    diameters = [(i, r.diameter_mm) for i, r in enumerate(readings) if r.diameter_mm is not None]
+    if diameters:
+        middle = float(np.median([d for _, d in diameters]))
+        chosen = readings[min(diameters, key=lambda item: abs(item[1] - middle))[0]]
+    else:
+        chosen = readings[0]
+    merged = BranchTraits(
+        reasons={}, method=dict(chosen.method), junction_m=chosen.junction_m, direction=chosen.direction,
+        polyline_m=chosen.polyline_m, radii_m=chosen.radii_m, diameter_arc_m=chosen.diameter_arc_m)
+    for name in TRAITS:
+        values = [getattr(r, name) for r in readings if getattr(r, name) is not None]
+        if values:
+            setattr(merged, name, float(np.median(values)))
+            merged.method[name] = f"median of {len(values)} of {len(readings)} {source}"
+        else:
+            reasons = sorted({r.reasons[name] for r in readings if name in r.reasons})
+            merged.reasons[name] = f"none of the {len(readings)} {source} measures it: " + ("; ".join(reasons) or "not measured")
+    return merged
 
 
 def _end_along(points: np.ndarray, start: np.ndarray, direction: np.ndarray, reach_m: float) -> np.ndarray:

@@ -312,3 +312,35 @@ def test_fill_unmeasured_trusts_the_primary_and_fills_only_its_gaps():
     both = fill_unmeasured(completion, scan)
     assert both.diameter_mm == 14.0 and both.polyline_m is completion.polyline_m
 
+
+
+def test_median_traits_takes_each_trait_from_the_readings_that_measure_it():
+    from real2sim.traits import BranchTraits, median_traits
+
+    line = np.array([[0.0, 0, 0], [0.1, 0, 0]])
+    readings = [
+        BranchTraits(diameter_mm=10.0, crotch_angle_deg=40.0, length_cm=None, height_cm=100.0,
+                     reasons={"length_cm": "no tip"}, polyline_m=line),
+        BranchTraits(diameter_mm=30.0, crotch_angle_deg=90.0, length_cm=None, height_cm=101.0,
+                     reasons={"length_cm": "too sparse"}, polyline_m=line * 2),
+        BranchTraits(diameter_mm=13.0, crotch_angle_deg=44.0, length_cm=None, height_cm=102.0,
+                     reasons={"length_cm": "no tip"}, polyline_m=line * 3, method={"ghosts": "none"}),
+        BranchTraits(diameter_mm=None, crotch_angle_deg=47.0, length_cm=None, height_cm=None,
+                     reasons={"diameter_mm": "arc too short", "length_cm": "no tip", "height_cm": "no trunk"}),
+    ]
+    merged = median_traits(readings, "mirrored completions")
+    # One wild reading of three (30 mm, 90 deg) moves the median to its neighbour, not toward itself.
+    assert merged.diameter_mm == 13.0 and merged.crotch_angle_deg == pytest.approx(45.5)
+    assert merged.height_cm == 101.0  # the median of the three that measure it
+    assert merged.method["diameter_mm"] == "median of 3 of 4 mirrored completions"
+    assert merged.method["crotch_angle_deg"] == "median of 4 of 4 mirrored completions"
+    # The geometry is the reading whose diameter is the reported one, with its processing notes.
+    assert merged.polyline_m is readings[2].polyline_m and merged.method["ghosts"] == "none"
+    # Measured by none: None, with every distinct reason.
+    assert merged.length_cm is None
+    assert merged.reasons == {"length_cm": "none of the 4 mirrored completions measures it: no tip; too sparse"}
+    assert readings[3].diameter_mm is None and "diameter_mm" not in readings[0].method  # inputs untouched
+    one = median_traits(readings[:1])
+    assert (one.diameter_mm, one.crotch_angle_deg, one.height_cm) == (10.0, 40.0, 100.0)
+    with pytest.raises(ValueError, match="at least one"):
+        median_traits([])
