@@ -1,11 +1,13 @@
 """Trait accuracy of one exported model against the raw partials, on one split of a dataset (the report's rows).
 
     python bench/bench_trait_accuracy.py --model MODEL.onnx --data DATASET [--split test|val] [--views 1] [--workers 2]
+                                         [--mirrors 1-4]
 
 Runs the Sim2Real report's measurement (training.sim2real_report) for its rows in one process: the
 raw partial (baseline), the model's completion, the scan with the completion where the scan cannot
 measure ("scan first", derived from the two), and the ground-truth complete cloud (the
-characterizer's floor), with the report's `tiny` budget trait options and pruning rules, and prints
+characterizer's floor), with the report's `tiny` budget trait options, pruning rules and completion
+reading (the median over 4 mirrored completions; ``--mirrors 1`` reads the completion alone), and prints
 the table and the model-to-baseline ratios of diameter and angle MAE (below 1: the model helps).
 Choices between models or settings are made on `--split val`; the test split only reports them.
 """
@@ -22,6 +24,7 @@ sys.path.insert(0, str(ROOT))
 
 
 def main() -> None:
+    from onnx_export.runtime import CompletionReading
     from real2sim.trait_metrics import error_summary
     from training.sim2real_report import (BASELINE, Row, load_report_config, markdown_table, measure_rows,
                                           score_row, test_branches, true_decisions)
@@ -33,8 +36,11 @@ def main() -> None:
     parser.add_argument("--views", type=int, default=1, help="views per test branch to measure (default 1)")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--threads", type=int, default=2, help="onnxruntime threads")
+    parser.add_argument("--mirrors", type=int, help="mirrored completions per view whose traits' median is read "
+                                                    "(default: the tiny budget's [completion] mirrors)")
     args = parser.parse_args()
     config = load_report_config("tiny")
+    reading = config.completion if args.mirrors is None else CompletionReading(args.mirrors)
     branches = test_branches(args.data, config.traits, args.split)
     truth = true_decisions(branches, config.pruning)
     model_row = Row(f"model {args.model.name}", "model")
@@ -42,7 +48,7 @@ def main() -> None:
             Row("Ground truth (complete)", "complete"))
     start = time.perf_counter()
     by_row = measure_rows(rows, branches, args.views, {model_row.name: args.model}, config.traits, args.threads,
-                          args.workers)
+                          args.workers, reading)
     print(f"[bench] measured in {time.perf_counter() - start:.0f} s", flush=True)
     measured = [by_row[row.name] for row in rows]
     scores = [score_row(row, m, truth, args.views, config.pruning) for row, m in zip(rows, measured)]

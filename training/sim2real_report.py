@@ -4,10 +4,11 @@
 
 Builds the FB (tall-spindle) and NB (Nozeran) datasets when missing, trains (or resumes, or
 reuses) one model per row, exports each to ONNX and completes every view of every held-out
-FB test branch with the torch-free runtime, then measures the traits of the raw, completed and
-ground-truth clouds (and, per model, the scan with the completion filling what the scan cannot
-measure) and scores them, and the pruning decisions they lead to, against the truth
-(real2sim.reference_traits). Every step keeps its files under OUT, so a rerun continues.
+FB test branch, and its x / y mirrors, with the torch-free runtime, then measures the traits of
+the raw, completed (the median over the mirrors) and ground-truth clouds (and, per model, the
+scan with the completion filling what the scan cannot measure) and scores them, and the pruning
+decisions they lead to, against the truth (real2sim.reference_traits). Every step keeps its
+files under OUT, so a rerun continues.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from onnx_export.runtime import MIRRORS, BranchCompleter, CompletionReading
 from real2sim.atomic import atomic_write_bytes
 from real2sim.dataset import read_layout
 from real2sim.io_points import read_points
@@ -33,7 +35,8 @@ from real2sim.pruning import PruningRules, prune
 from real2sim.qsm import read_qsm
 from real2sim.reference_traits import reference_branch_traits
 from real2sim.trait_metrics import ErrorSummary, cut_score, error_summary
-from real2sim.traits import BranchTraits, TraitOptions, diameter_from_fallback, measure_branch, scan_first
+from real2sim.traits import (BranchTraits, TraitOptions, diameter_from_fallback, measure_branch, median_traits,
+                             scan_first)
 
 BUDGET_FOLDER = Path(__file__).parent / "configs" / "report"
 DEFAULT_OUT = Path("reports") / "quickstart"
@@ -73,6 +76,7 @@ class ReportConfig:
     models: ModelBudget = field(default_factory=ModelBudget)
     traits: TraitOptions = field(default_factory=TraitOptions)
     pruning: PruningRules = field(default_factory=PruningRules)
+    completion: CompletionReading = field(default_factory=CompletionReading)
 
 
 @dataclass(frozen=True)
@@ -127,7 +131,7 @@ def load_report_config(name_or_path: str | Path) -> ReportConfig:
         document = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as error:
         raise ReportConfigError(f"{path}: {error}") from None
-    unknown = sorted(set(document) - {"budget", "data", "models", "traits", "pruning"})
+    unknown = sorted(set(document) - {"budget", "data", "models", "traits", "pruning", "completion"})
     if unknown:
         raise ReportConfigError(f"{path}: unknown top-level key(s) {', '.join(unknown)}")
     return ReportConfig(
@@ -135,7 +139,8 @@ def load_report_config(name_or_path: str | Path) -> ReportConfig:
         data=_section(DataBudget, document.get("data", {}), "data", str(path)),
         models=_section(ModelBudget, document.get("models", {}), "models", str(path)),
         traits=_section(TraitOptions, document.get("traits", {}), "traits", str(path)),
-        pruning=_section(PruningRules, document.get("pruning", {}), "pruning", str(path)))
+        pruning=_section(PruningRules, document.get("pruning", {}), "pruning", str(path)),
+        completion=_section(CompletionReading, document.get("completion", {}), "completion", str(path)))
 
 
 # --------------------------------------------------------------------------- datasets and models
@@ -239,17 +244,19 @@ class Measurement:
     cloud_m: np.ndarray
 
 
-def row_clouds(row: Row, branches: list[TestBranch], view: int, onnx_path: Path | None, threads: int) -> list[np.ndarray]:
-    """The clouds (branch-local metres) a row measures for one view of every test branch."""
+def row_clouds(row: Row, branches: list[TestBranch], view: int, completer=None,
+               mirror: tuple[int, int] = MIRRORS[0]) -> list[np.ndarray]:
+    """The clouds (branch-local metres) a row measures for one view of every test branch.
+
+    completer: the model row's onnx_export.runtime.BranchCompleter; its completions are of the
+    partials under mirror (one of MIRRORS).
+    """
     if row.cloud == "complete":
         return [read_points(b.complete_path) for b in branches]
     partials = [read_points(b.partial_paths[view]) for b in branches]
     if row.cloud == "partial":
         return partials
-    from onnx_export.runtime import BranchCompleter
-
-    completer = BranchCompleter(onnx_path, threads=threads)
-    return [c.dense for c in completer.complete_many(partials)]
+    return [c.dense for c in completer.complete_many(partials, mirror=mirror)]
 
 
 def _traits_of(job: tuple) -> BranchTraits:
@@ -259,24 +266,37 @@ def _traits_of(job: tuple) -> BranchTraits:
 
 
 def measure_row(row: Row, branches: list[TestBranch], views: int, onnx_path: Path | None, options: TraitOptions,
-                threads: int, workers: int = 1) -> list[Measurement]:
-    """Measure every view of every test branch for one row; traits in workers processes, CD in this one."""
+                threads: int, workers: int = 1,
+                reading: CompletionReading = CompletionReading()) -> list[Measurement]:
+    """Measure every view of every test branch for one row; traits in workers processes, CD in this one.
+
+    A model row's traits are the median over its completions of reading.mirrors mirrors of each
+    partial (real2sim.traits.median_traits); its cloud and CD are the identity mirror's.
+    """
     from concurrent.futures import ProcessPoolExecutor
     import multiprocessing
 
+    completer = BranchCompleter(onnx_path, threads=threads) if row.cloud == "model" else None
+    mirrors = MIRRORS[:reading.mirrors] if completer is not None else MIRRORS[:1]
     measurements = []
-    bar = progress_bar(views * len(branches), f"measure {row.name}", unit="branch")
+    bar = progress_bar(views * len(branches) * len(mirrors), f"measure {row.name}", unit="cloud")
     # spawn, not fork: this process may hold torch's and onnxruntime's threads.
     pool = (ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) if workers > 1 else None)
     try:
         for view in range(views):
-            clouds = row_clouds(row, branches, view, onnx_path, threads)
-            jobs = [(cloud, b.trunk_centres_m, b.trunk_radii_m, options) for b, cloud in zip(branches, clouds)]
-            traits = pool.map(_traits_of, jobs) if pool is not None else map(_traits_of, jobs)
-            for branch, cloud, branch_traits in zip(branches, clouds, traits):
+            readings, clouds = [], None
+            for mirror in mirrors:
+                mirrored = row_clouds(row, branches, view, completer, mirror)
+                if clouds is None:  # the unmirrored clouds: the row's cloud and CD
+                    clouds = mirrored
+                jobs = [(cloud, b.trunk_centres_m, b.trunk_radii_m, options) for b, cloud in zip(branches, mirrored)]
+                readings.append(list(pool.map(_traits_of, jobs) if pool is not None else map(_traits_of, jobs)))
+                bar.update(len(branches))
+            for index, (branch, cloud) in enumerate(zip(branches, clouds)):
+                branch_traits = (median_traits([of_mirror[index] for of_mirror in readings], "mirrored completions")
+                                 if len(readings) > 1 else readings[0][index])
                 cd = 0.0 if row.cloud == "complete" else chamfer_l1_x1000(cloud, read_points(branch.complete_path))
                 measurements.append(Measurement(row.name, branch, view, branch_traits, cd, cloud))
-                bar.update(1)
     finally:
         if pool is not None:
             pool.shutdown()
@@ -301,14 +321,14 @@ def scan_first_measurements(row: Row, scan: list[Measurement], completed: list[M
 
 
 def measure_rows(rows, branches: list[TestBranch], views: int, onnx_paths: dict, options: TraitOptions, threads: int,
-                 workers: int = 1) -> dict[str, list[Measurement]]:
+                 workers: int = 1, reading: CompletionReading = CompletionReading()) -> dict[str, list[Measurement]]:
     """Each row's measurements by name, in order; scan-first rows are derived from BASELINE and their model row."""
     measurements = {}
     for row in rows:
         measurements[row.name] = (
             scan_first_measurements(row, measurements[BASELINE.name], measurements[row.completes])
             if row.cloud == "scan-first" else
-            measure_row(row, branches, views, onnx_paths.get(row.name), options, threads, workers))
+            measure_row(row, branches, views, onnx_paths.get(row.name), options, threads, workers, reading))
     return measurements
 
 
@@ -430,6 +450,13 @@ def markdown_table(scores: list[RowScore]) -> str:
     return "\n".join(lines)
 
 
+def _reading_line(reading: CompletionReading) -> str:
+    if reading.mirrors == 1:
+        return "A model row measures the completion of each partial."
+    return (f"A model row's traits are, per trait, the median over the completions of the partial and of its first "
+            f"{reading.mirrors - 1} x/y mirror(s) (each mirrored back); its CD is the unmirrored completion's.")
+
+
 def report_markdown(config: ReportConfig, scores: list[RowScore], branches: list[TestBranch], figures: dict[str, str],
                     command: str, seconds: float) -> str:
     trees = sorted({b.tree_id for b in branches})
@@ -454,6 +481,7 @@ How to read it:
 - MAE, MAPE and RMSE are over the cases where the trait could be measured (the last column says how many);
   CD-l1 x 1000 is in mm against the complete cloud; cut precision / recall pool every view of every test tree
   (a precision or recall with no cut to count is shown as 0).
+- {_reading_line(config.completion)}
 - A "scan first" row measures the raw scan and takes a trait from that model's completion only where the scan
   cannot measure it; its CD is that of the cloud its diameter came from.
 - The ground-truth row is the characterizer's own floor.
@@ -474,7 +502,8 @@ def run_report(config: ReportConfig, out: Path, fb_data: Path | None = None, nb_
     branches = test_branches(data["fb"], config.traits)
     views = len(branches[0].partial_paths)
     truth = true_decisions(branches, config.pruning)
-    measurements = measure_rows(ROWS, branches, views, models, config.traits, threads, config.data.workers)
+    measurements = measure_rows(ROWS, branches, views, models, config.traits, threads, config.data.workers,
+                                config.completion)
     scores = [score_row(row, measurements[row.name], truth, views, config.pruning) for row in ROWS]
     decisions = {row.name: row_decisions(measurements[row.name], views, config.pruning) for row in ROWS}
 

@@ -13,6 +13,7 @@ pytest.importorskip("torch")
 pytest.importorskip("onnxruntime")
 pytest.importorskip("matplotlib")
 
+from real2sim.traits import measure_branch  # noqa: E402
 from training.sim2real_report import ROWS, SUMMARY_COLUMNS, ReportConfigError, load_report_config, main  # noqa: E402
 
 # Not marked `blender`: the datasets are built with bpy in a subprocess (the fixture skips without it), and the
@@ -119,6 +120,9 @@ def test_bad_budget_files_and_datasets_are_refused(tmp_path, capsys):
     bad.write_text("[data]\nfb_tree = 3\n")
     with pytest.raises(ReportConfigError, match=r"bad\.toml: \[data\] has unknown key\(s\) fb_tree"):
         load_report_config(bad)
+    bad.write_text("[completion]\nmirrors = 5\n")
+    with pytest.raises(ReportConfigError, match=r"bad\.toml: \[completion\]: mirrors must be 1 to 4, got 5"):
+        load_report_config(bad)
     assert main(["--budget", "nonesuch"]) == 1
     assert "no such report budget" in capsys.readouterr().err
     assert main(["--budget", "tiny", "--fb-data", str(tmp_path)]) == 1
@@ -159,3 +163,35 @@ def test_a_model_resumed_under_a_changed_config_is_refused(report, tmp_path, cap
     error = capsys.readouterr().err
     assert "last.pt" in error and "train.lr: run 0.001, given 0.002" in error
     assert [p.stat().st_mtime_ns for p in sorted((report / "models").glob("*/last.pt"))] == stamps
+
+
+def test_a_model_rows_traits_are_the_median_over_its_mirrored_completions(report):
+    from onnx_export.runtime import MIRRORS, BranchCompleter
+    from real2sim.io_points import read_points
+    from training.sim2real_report import MODEL_ROWS, chamfer_l1_x1000, test_branches
+
+    config = load_report_config("tiny")
+    assert config.completion.mirrors == len(MIRRORS)
+    row = MODEL_ROWS[-1]
+    completer = BranchCompleter(report / "models" / row.slug / "model.onnx", threads=1)
+    branches = test_branches(report / "data" / "fb", config.traits)
+    table = {(r["tree_id"], r["branch_id"], r["view"]): r
+             for r in csv.DictReader((report / "branches.csv").open()) if r["row"] == row.name}
+    spread = []
+    for branch in branches[:3]:
+        partial = read_points(branch.partial_paths[0])
+        readings = [measure_branch(c.dense, trunk_axis_m=branch.trunk_centres_m, trunk_radii_m=branch.trunk_radii_m,
+                                   junction_m=np.zeros(3), options=config.traits)
+                    for c in completer.complete_mirrored(partial)]
+        reported = table[(branch.tree_id, str(branch.branch_id), "0")]
+        for trait in ("diameter_mm", "crotch_angle_deg"):
+            values = [getattr(r, trait) for r in readings if getattr(r, trait) is not None]
+            if values:  # branches.csv keeps 4 decimals
+                assert float(reported[trait]) == pytest.approx(float(np.median(values)), abs=1e-3)
+            else:
+                assert reported[trait] == ""
+            spread.append(np.ptp(values) if values else 0.0)
+        # the CD is the unmirrored completion's
+        cd = chamfer_l1_x1000(completer.complete(partial).dense, read_points(branch.complete_path))
+        assert float(reported["cd_l1_x1000"]) == pytest.approx(cd, abs=1e-3)
+    assert max(spread) > 0  # the mirrors do read differently: the median is not one of them repeated
