@@ -11,11 +11,14 @@ from bpy_extras.io_utils import ImportHelper
 
 from .long_jobs import JobError, SteppedOperator
 from .preferences import bundled_model_path, preferences
-from .properties import settings_of
+from .properties import config_from, settings_of
 from .selection import KIND, select_only, selected_clouds
 
 POINT_SUFFIXES = (".ply", ".pcd", ".las", ".laz", ".xyz", ".txt", ".csv")
 PASSED_ON = ("real2sim_tree_id", "real2sim_tree_object", "real2sim_branch_id", "real2sim_junction_m")
+# The completed cloud's points are the unmirrored completion; mirror k of onnx_export.runtime.MIRRORS is kept
+# in this point attribute, so Compute Traits can take the median over them (CompletionReading).
+MIRRORED_DENSE = "real2sim_mirror_{}"
 
 
 class REAL2SIM_OT_import_points(bpy.types.Operator, ImportHelper):
@@ -82,20 +85,26 @@ def load_completer(path: Path, threads: int | None):
 
 
 class REAL2SIM_OT_complete(SteppedOperator, bpy.types.Operator):
-    """Complete the selected branch clouds: <name>_completed points, a <name>_skeleton curve with the predicted radii"""
+    """Complete the selected branch clouds: <name>_completed points (with its mirrors' completions), a <name>_skeleton
+    curve with the predicted radii"""
 
     bl_idname = "real2sim.complete"
     bl_label = "Complete Branches"
     bl_options = {"REGISTER", "UNDO"}
 
     def steps(self, context):
-        from headless.point_cloud_objects import point_cloud_object, points_world, skeleton_curve_object
-        from onnx_export.runtime import InvalidPointsError
+        from headless.point_cloud_objects import (point_cloud_object, points_world, skeleton_curve_object,
+                                                  write_point_vectors)
+        from onnx_export.runtime import CompletionReading, InvalidPointsError
         from real2sim.cloud_units import branch_units_problem
         from real2sim.polyline import skeleton_polyline
 
         settings, scene = settings_of(context), context.scene
         clouds = selected_clouds(context)
+        try:
+            reading = config_from(settings, CompletionReading, "completion_")
+        except ValueError as error:
+            raise JobError(f"completion: {error}") from None
         completer = load_completer(model_path(settings, context), preferences(context)["threads"])
         points = {obj.name: points_world(obj) for obj in clouds}
         for obj in clouds:  # refuse bad input before anything is made
@@ -111,10 +120,12 @@ class REAL2SIM_OT_complete(SteppedOperator, bpy.types.Operator):
             scene.collection.children.link(collection)
         self.made = []
         for index, obj in enumerate(clouds):
-            result = completer.complete(points[obj.name])
+            result, *mirrored = completer.complete_mirrored(points[obj.name], mirrors=reading.mirrors)
             dense = point_cloud_object(f"{obj.name}_completed", result.dense, collection,
                                        colors=np.tile([0.15, 0.45, 0.85, 1.0], (len(result.dense), 1)),
                                        point_radius_m=settings.point_radius_m)
+            for number, completion in enumerate(mirrored, start=1):
+                write_point_vectors(dense, MIRRORED_DENSE.format(number), completion.dense)
             dense[KIND] = "completed"
             dense["real2sim_source_object"] = obj.name
             for key in PASSED_ON:

@@ -46,14 +46,32 @@ def scan_of(obj: bpy.types.Object) -> bpy.types.Object | None:
     return source if source is not None and source.type == "MESH" else None
 
 
+def mirrored_completions(obj: bpy.types.Object) -> list[np.ndarray]:
+    """The completions of the mirrors of a completed cloud's scan (world metres), as Complete Branches kept them."""
+    from headless.point_cloud_objects import point_vectors_world
+
+    from .operators_completion import MIRRORED_DENSE
+
+    found = []
+    while (points := point_vectors_world(obj, MIRRORED_DENSE.format(len(found) + 1))) is not None:
+        found.append(points)
+    return found
+
+
 def measure_object(obj: bpy.types.Object, scene: bpy.types.Scene, options, scan_first: bool,
                    predicted_skeleton: bool):
     """BranchTraits of a branch cloud; scan first: a completion's scan, the completion filling what the scan cannot;
-    predicted_skeleton: a completed cloud measured along its skeleton curve."""
+    predicted_skeleton: a completed cloud measured along its skeleton curve. A completed cloud without
+    predicted_skeleton is read as the median over its mirrors' completions (real2sim.traits.median_traits)."""
     from real2sim import traits
 
     def measure(cloud: bpy.types.Object):
-        return traits.measure_branch(**branch_inputs(cloud, scene, predicted_skeleton), options=options)
+        inputs = branch_inputs(cloud, scene, predicted_skeleton)
+        mirrored = [] if predicted_skeleton else mirrored_completions(cloud)
+        readings = [traits.measure_branch(**inputs, options=options)]
+        for points in mirrored:  # the mirrors have no skeleton curve of their own
+            readings.append(traits.measure_branch(**{**inputs, "points_m": points}, options=options))
+        return readings[0] if len(readings) == 1 else traits.median_traits(readings, "mirrored completions")
 
     scan = scan_of(obj) if scan_first else None
     return measure(obj) if scan is None else traits.scan_first(measure(scan), lambda: measure(obj))

@@ -105,6 +105,7 @@ class REAL2SIM_PT_completion(_Real2SimPanel, bpy.types.Panel):
             layout.prop(settings, "model_path")
         elif not preferences(context)["default_model_path"] and not bundled_model_path().is_file():
             layout.label(text="No bundled model installed: choose an .onnx File", icon="ERROR")
+        layout.prop(settings, "completion_mirrors")
         layout.prop(settings, "point_radius_m")
         layout.operator("real2sim.complete", icon="MOD_REMESH")
 

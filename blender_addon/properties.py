@@ -9,6 +9,7 @@ import numpy as np
 from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty,
                        StringProperty)
 
+from onnx_export.runtime import CompletionReading
 from real2sim.config import BuildConfig
 from real2sim.dataset_config import PRESETS, DatasetConfig, preset_config
 from real2sim.pruning import PruningRules
@@ -161,6 +162,7 @@ def _settings_class() -> type:
             ("DEFAULT", "Default", "the model of the add-on preferences, else the bundled one"),
             ("FILE", "File", "any .onnx exported by onnx_export.export")], default="DEFAULT"),
         "model_path": StringProperty(name="ONNX model", subtype="FILE_PATH"),
+        **dataclass_properties(CompletionReading, "completion_"),
         # Traits and pruning
         **dataclass_properties(TraitOptions, "traits_", only=TRAIT_FIELDS),
         # Both defaults are the better reading of a `small` model's completions (docs/traits.md).

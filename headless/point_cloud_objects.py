@@ -116,9 +116,35 @@ def show_as_points(obj: bpy.types.Object, point_radius_m: float = DEFAULT_POINT_
 
 def points_world(obj: bpy.types.Object) -> np.ndarray:
     """The world positions (N, 3) float64 metres of a mesh object's vertices."""
+    return point_vectors_world(obj, "position")
+
+
+def write_point_vectors(obj: bpy.types.Object, name: str, points_m: np.ndarray) -> None:
+    """Keep a second set of points (N, 3) world metres on a cloud of N points: a per-point vector attribute.
+
+    Stored in the object's frame like its vertices, so the set moves with the object.
+    """
     mesh = obj.data
-    local = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
-    mesh.attributes["position"].data.foreach_get("vector", local)
+    points = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+    if len(points) != len(mesh.vertices):
+        raise ValueError(f"{len(points)} points for the {len(mesh.vertices)} of {obj.name}")
+    # matrix_basis, not matrix_world: a just-made object's world matrix is updated only later
+    inverse = np.linalg.inv(np.array(obj.matrix_basis, dtype=np.float64))
+    local = points @ inverse[:3, :3].T + inverse[:3, 3]
+    attribute = mesh.attributes.get(name) or mesh.attributes.new(name, "FLOAT_VECTOR", "POINT")
+    attribute.data.foreach_set("vector", local.astype(np.float32).ravel())
+
+
+def point_vectors_world(obj: bpy.types.Object, name: str) -> np.ndarray | None:
+    """A per-point vector attribute of a mesh object ("position": its vertices) as world (N, 3) float64 metres.
+
+    None when the mesh has no point vector attribute of that name.
+    """
+    attribute = obj.data.attributes.get(name)
+    if attribute is None or attribute.data_type != "FLOAT_VECTOR" or attribute.domain != "POINT":
+        return None
+    local = np.empty(len(attribute.data) * 3, dtype=np.float32)
+    attribute.data.foreach_get("vector", local)
     matrix = np.array(obj.matrix_world, dtype=np.float64)
     return local.reshape(-1, 3).astype(np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
 

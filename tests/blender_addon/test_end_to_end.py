@@ -169,9 +169,9 @@ def test_export_dataset_writes_a_dataset_that_passes_the_check(loop):
 
 def test_complete_makes_completed_points_and_a_skeleton_curve_with_the_predicted_radii(loop, tiny_models):
     pytest.importorskip("onnxruntime")
-    from blender_addon.operators_traits import branch_inputs
+    from blender_addon.operators_traits import branch_inputs, mirrored_completions
     from headless.point_cloud_objects import curve_points_world, points_world
-    from onnx_export.runtime import BranchCompleter
+    from onnx_export.runtime import MIRRORS, BranchCompleter
     from real2sim.polyline import arc_length_m, skeleton_polyline
 
     settings = bpy.context.scene.real2sim
@@ -186,6 +186,11 @@ def test_complete_makes_completed_points_and_a_skeleton_curve_with_the_predicted
         curve = bpy.data.objects[f"{obj.name}_skeleton"]
         assert len(dense.data.vertices) == completer.dense_points
         np.testing.assert_allclose(points_world(dense), expected.dense, atol=1e-5)
+        # the other mirrors' completions stay on the cloud, in its frame (CompletionReading's default: all four)
+        kept = mirrored_completions(dense)
+        assert len(kept) == len(MIRRORS) - 1
+        for mirror, points in zip(MIRRORS[1:], kept):
+            np.testing.assert_allclose(points, completer.complete(points_world(obj), mirror=mirror).dense, atol=1e-5)
         centers, radii = curve_points_world(curve)
         assert curve.data.splines[0].type == "POLY" and curve.data.bevel_depth == 1.0
         # The predicted skeleton is a set: the curve orders it from the junction outward.
@@ -257,8 +262,8 @@ def test_scan_first_measures_the_scan_and_takes_from_the_completion_only_its_gap
 
 
 def test_predicted_skeleton_setting_measures_a_completion_along_its_skeleton_curve(loop):
-    from blender_addon.operators_traits import branch_inputs
-    from real2sim.traits import TRAITS, TraitOptions, measure_branch
+    from blender_addon.operators_traits import branch_inputs, mirrored_completions
+    from real2sim.traits import TRAITS, TraitOptions, measure_branch, median_traits
 
     completed = sorted((o for o in bpy.data.objects if o.get("real2sim_kind") == "completed"), key=lambda o: o.name)
     if not completed:
@@ -273,10 +278,15 @@ def test_predicted_skeleton_setting_measures_a_completion_along_its_skeleton_cur
     along, estimated = measure(obj, True), measure(obj, False)
     assert along.method["skeleton"].startswith("given") and not estimated.method.get("skeleton", "").startswith("given")
     assert along.row() != estimated.row()
+    # Without the curve, the cloud is read as the median over its own and its mirrors' completions.
+    mirrors = [measure_branch(**{**branch_inputs(obj, scene), "points_m": points}, options=TraitOptions())
+               for points in mirrored_completions(obj)]
+    median = median_traits([estimated, *mirrors], "mirrored completions")
+    assert len(mirrors) == 3 and median.row() != estimated.row()
     try:
         settings.traits_scan_first = False
         select([obj])
-        for on, expected in ((True, along), (False, estimated)):
+        for on, expected in ((True, along), (False, median)):
             settings.traits_predicted_skeleton = on
             assert bpy.ops.real2sim.compute_traits() == {"FINISHED"}
             row = settings.trait_rows[0]

@@ -84,6 +84,18 @@ def test_a_mismatched_model_is_refused_with_the_reason(scene, tiny_models):
     refused(bpy.ops.real2sim.complete, "format version 99 is not supported")
 
 
+def test_a_mirror_count_out_of_range_is_refused(scene, tiny_models):
+    pytest.importorskip("onnxruntime")
+    select([cloud("branch", branch_points())])
+    scene.real2sim.model_source, scene.real2sim.model_path = "FILE", str(tiny_models["tiny"])
+    try:
+        for count in (0, 5):
+            scene.real2sim.completion_mirrors = count
+            refused(bpy.ops.real2sim.complete, f"completion: mirrors must be 1 to 4, got {count}")
+    finally:
+        scene.real2sim.property_unset("completion_mirrors")
+
+
 def test_a_cloud_in_millimetres_and_a_missing_model_are_refused(scene, tiny_models, tmp_path):
     pytest.importorskip("onnxruntime")
     select([cloud("branch_mm", branch_points(1000.0))])
