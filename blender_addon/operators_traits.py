@@ -67,11 +67,9 @@ def measure_object(obj: bpy.types.Object, scene: bpy.types.Scene, options, scan_
 
     def measure(cloud: bpy.types.Object):
         inputs = branch_inputs(cloud, scene, predicted_skeleton)
-        mirrored = [] if predicted_skeleton else mirrored_completions(cloud)
-        readings = [traits.measure_branch(**inputs, options=options)]
-        for points in mirrored:  # the mirrors have no skeleton curve of their own
-            readings.append(traits.measure_branch(**{**inputs, "points_m": points}, options=options))
-        return readings[0] if len(readings) == 1 else traits.median_traits(readings, "mirrored completions")
+        mirrored = [] if predicted_skeleton else mirrored_completions(cloud)  # the mirrors have no skeleton curve
+        return traits.measure_readings([inputs.pop("points_m"), *mirrored], "mirrored completions", **inputs,
+                                       options=options)
 
     scan = scan_of(obj) if scan_first else None
     return measure(obj) if scan is None else traits.scan_first(measure(scan), lambda: measure(obj))

@@ -59,6 +59,7 @@ __all__ = [
     "density_filter",
     "measure_branch",
     "median_traits",
+    "measure_readings",
     "trunk_diameter_mm",
     "ids_from_path",
     "write_traits_csv",
@@ -863,6 +864,16 @@ def median_traits(readings, source: str = "readings") -> BranchTraits:
             reasons = sorted({r.reasons[name] for r in readings if name in r.reasons})
             merged.reasons[name] = f"none of the {len(readings)} {source} measures it: " + ("; ".join(reasons) or "not measured")
     return merged
+
+
+def measure_readings(clouds_m, source: str = "readings", **measure_inputs) -> BranchTraits:
+    """median_traits of measure_branch(cloud, **measure_inputs) for each cloud (N_i, 3) metres of one branch.
+
+    One cloud gives its own traits. For a completion and its mirrors' completions (the Blender
+    extension's reading of a completed cloud; the Sim2Real report does the same in parallel).
+    """
+    readings = [measure_branch(cloud, **measure_inputs) for cloud in clouds_m]
+    return readings[0] if len(readings) == 1 else median_traits(readings, source)
 
 
 def _end_along(points: np.ndarray, start: np.ndarray, direction: np.ndarray, reach_m: float) -> np.ndarray:

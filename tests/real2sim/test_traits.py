@@ -344,3 +344,18 @@ def test_median_traits_takes_each_trait_from_the_readings_that_measure_it():
     assert (one.diameter_mm, one.crotch_angle_deg, one.height_cm) == (10.0, 40.0, 100.0)
     with pytest.raises(ValueError, match="at least one"):
         median_traits([])
+
+
+def test_measure_readings_is_the_median_of_measure_branch_over_the_clouds():
+    from real2sim.traits import measure_readings, median_traits
+
+    sc = scene(angle_deg=60.0)
+    inputs = dict(trunk_axis_m=sc["trunk_axis"], trunk_radii_m=sc["trunk_radii"])
+    rng = np.random.default_rng(3)
+    clouds = [sc["cloud"], sc["cloud"] * [1.1, 1.1, 1.0], sc["cloud"] + rng.normal(0, 0.0005, sc["cloud"].shape)]
+    each = [measure_branch(c, **inputs) for c in clouds]
+    merged = measure_readings(clouds, "clouds", **inputs)
+    assert merged.row() == median_traits(each, "clouds").row()
+    assert merged.diameter_mm == pytest.approx(np.median([t.diameter_mm for t in each]))
+    assert len({round(t.diameter_mm, 3) for t in each}) == 3  # three different readings went into it
+    assert measure_readings(clouds[:1], **inputs).row() == each[0].row()  # one cloud: its own traits
