@@ -245,28 +245,27 @@ def _circle_consensus(p: np.ndarray, trials: int = 40) -> np.ndarray | None:
     """0/1 weights (n,) of the largest set near one 3-point circle (RANSAC start), or None for a collinear set.
 
     The inlier band is 5 % of the radius (at least 0.3 mm), so noise wider than that only
-    shrinks the start set; the Tukey iterations after it take the rest back in.
+    shrinks the start set; the Tukey iterations after it take the rest back in. All trials'
+    circles are scored at once; the triples are drawn one per trial, as a loop over trials would.
     """
     rng = np.random.default_rng(len(p))
     extent = float(np.ptp(p, axis=0).max())
-    best, best_count = None, 0
-    for _ in range(trials):
-        a, b, c = p[rng.choice(len(p), 3, replace=False)]
-        d = 2.0 * (a[0] * (b[1] - c[1]) + b[0] * (c[1] - a[1]) + c[0] * (a[1] - b[1]))
-        if abs(d) < 1e-18:
-            continue
-        sa, sb, sc = a @ a, b @ b, c @ c
-        centre = np.array([sa * (b[1] - c[1]) + sb * (c[1] - a[1]) + sc * (a[1] - b[1]),
-                           sa * (c[0] - b[0]) + sb * (a[0] - c[0]) + sc * (b[0] - a[0])]) / d
-        r = float(np.linalg.norm(a - centre))
-        if r > extent:  # a near-straight arc: no real circle
-            continue
-        near = np.abs(np.linalg.norm(p - centre, axis=1) - r) <= max(0.05 * r, 3e-4)
-        if near.sum() > best_count:
-            best, best_count = near, int(near.sum())
-    if best is None or best_count < 3:
+    a, b, c = np.moveaxis(p[np.array([rng.choice(len(p), 3, replace=False) for _ in range(trials)])], 1, 0)
+    d = 2.0 * (a[:, 0] * (b[:, 1] - c[:, 1]) + b[:, 0] * (c[:, 1] - a[:, 1]) + c[:, 0] * (a[:, 1] - b[:, 1]))
+    valid = np.abs(d) >= 1e-18
+    d = np.where(valid, d, 1.0)
+    sa, sb, sc = (a * a).sum(axis=1), (b * b).sum(axis=1), (c * c).sum(axis=1)
+    centres = np.column_stack([sa * (b[:, 1] - c[:, 1]) + sb * (c[:, 1] - a[:, 1]) + sc * (a[:, 1] - b[:, 1]),
+                               sa * (c[:, 0] - b[:, 0]) + sb * (a[:, 0] - c[:, 0]) + sc * (b[:, 0] - a[:, 0])]) / d[:, None]
+    radii = np.linalg.norm(a - centres, axis=1)
+    valid &= radii <= extent  # a near-straight arc: no real circle
+    near = np.abs(np.linalg.norm(p[None, :, :] - centres[:, None, :], axis=2) - radii[:, None]) <= np.maximum(
+        0.05 * radii, 3e-4)[:, None]
+    counts = np.where(valid, near.sum(axis=1), 0)
+    best = int(np.argmax(counts))  # the first trial with the most, as a strict > over the trials keeps
+    if counts[best] < 3:
         return None if _kasa(p, np.ones(len(p))) is None else np.ones(len(p))
-    return best.astype(np.float64)
+    return near[best].astype(np.float64)
 
 
 def fit_circle_cpc(points_2d: np.ndarray, lam: float = 1000.0, iterations: int = 8, min_points: int = 8,

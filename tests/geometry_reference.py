@@ -65,3 +65,29 @@ def perpendicular_directions(tangent: np.ndarray, count: int) -> np.ndarray:
     v = np.cross(tangent, u)
     angles = np.linspace(0, 2 * np.pi, count, endpoint=False)
     return np.cos(angles)[:, None] * u + np.sin(angles)[:, None] * v
+
+
+def circle_consensus_loop(p: np.ndarray, trials: int = 40):
+    """real2sim.traits._circle_consensus one trial at a time, as it was first written (0/1 weights (n,) or None)."""
+    from real2sim.traits import _kasa
+
+    rng = np.random.default_rng(len(p))
+    extent = float(np.ptp(p, axis=0).max())
+    best, best_count = None, 0
+    for _ in range(trials):
+        a, b, c = p[rng.choice(len(p), 3, replace=False)]
+        d = 2.0 * (a[0] * (b[1] - c[1]) + b[0] * (c[1] - a[1]) + c[0] * (a[1] - b[1]))
+        if abs(d) < 1e-18:
+            continue
+        sa, sb, sc = a @ a, b @ b, c @ c
+        centre = np.array([sa * (b[1] - c[1]) + sb * (c[1] - a[1]) + sc * (a[1] - b[1]),
+                           sa * (c[0] - b[0]) + sb * (a[0] - c[0]) + sc * (b[0] - a[0])]) / d
+        r = float(np.linalg.norm(a - centre))
+        if r > extent:
+            continue
+        near = np.abs(np.linalg.norm(p - centre, axis=1) - r) <= max(0.05 * r, 3e-4)
+        if near.sum() > best_count:
+            best, best_count = near, int(near.sum())
+    if best is None or best_count < 3:
+        return None if _kasa(p, np.ones(len(p))) is None else np.ones(len(p))
+    return best.astype(np.float64)

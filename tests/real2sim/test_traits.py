@@ -97,6 +97,31 @@ def test_circle_fit_rejects_outliers_and_partial_arcs_stay_unbiased():
     assert inliers[:200].all()
 
 
+def test_circle_consensus_scores_every_trial_as_the_loop_over_trials_does():
+    from geometry_reference import circle_consensus_loop
+
+    from real2sim.traits import _circle_consensus
+
+    rng = np.random.default_rng(7)
+    clouds = []
+    for n in (3, 5, 12, 60, 400):
+        th = rng.uniform(0, rng.uniform(0.5, 2 * math.pi), n)
+        radius = rng.uniform(0.003, 0.05)
+        ring = np.column_stack([radius * np.cos(th), radius * np.sin(th)]) + rng.normal(0, 0.0005, (n, 2))
+        clouds += [ring, np.vstack([ring, rng.uniform(-0.06, 0.06, (n // 3 + 1, 2))])]
+    clouds += [np.column_stack([np.linspace(0, 1, 30), np.zeros(30)]),  # collinear: no circle
+               np.column_stack([np.linspace(0, 1, 30), 1e-9 * rng.normal(size=30)]),  # nearly: no real circle
+               np.repeat([[0.1, 0.2]], 10, axis=0)]  # one place
+    fallbacks = 0
+    for cloud in clouds:
+        expected, got = circle_consensus_loop(cloud), _circle_consensus(cloud)
+        assert (expected is None) == (got is None)
+        if expected is not None:
+            np.testing.assert_array_equal(got, expected)
+            fallbacks += int(got.all())
+    assert fallbacks < len(clouds) // 2  # mostly a consensus subset, not the all-points fallback
+
+
 def test_circle_fit_of_a_line_or_too_few_points_is_none():
     assert fit_circle_cpc(np.column_stack([np.linspace(0, 1, 50), np.zeros(50)])) is None
     assert fit_circle_cpc(np.array([[0.0, 1.0], [1.0, 0.0], [-1.0, 0.0]])) is None
