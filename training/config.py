@@ -40,6 +40,9 @@ class TrainSettings:
     seed: int = 0
     num_workers: int = 0
     amp: bool = True  # on CUDA only
+    # Each training item also turned about the vertical axis by a uniform angle (a scanner elsewhere
+    # around the tree); off reproduces the runs before session 19.
+    rotate_about_z: bool = False
     fscore_threshold_m: float = 0.01  # in normalised units for validation; evaluate reports metres
 
 

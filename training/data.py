@@ -65,11 +65,14 @@ class BranchDataset(Dataset):
     and skeleton, negating x with probability ``mirror_prob`` and independently y with
     probability ``mirror_prob``; z is never flipped (z is up: gravity shapes branches). The
     mirror acts in metres before normalising, so ``center``/``scale`` invert to the mirrored
-    metres. Nothing is cached: each item reads its files (memory stays flat with dataset size).
+    metres. With ``rotate_about_z`` the augmented item is then turned about the vertical axis
+    through the junction by an angle uniform in [0, 360) degrees, drawn after the mirror so that
+    the view, subset and mirror stay those of an item without it. Nothing is cached: each item reads its files (memory stays flat with dataset size).
     """
 
     def __init__(self, root, split: str = "train", points: int = INPUT_POINTS, *, seed: int = 0,
-                 augment: bool | None = None, mirror_prob: float = 0.5, views: int | None = None) -> None:
+                 augment: bool | None = None, mirror_prob: float = 0.5, rotate_about_z: bool = False,
+                 views: int | None = None) -> None:
         if split not in SPLITS:
             raise ValueError(f"split {split!r} must be one of {', '.join(SPLITS)}")
         if int(points) < 1:
@@ -83,6 +86,7 @@ class BranchDataset(Dataset):
         self.seed = int(seed)
         self.augment = (split == "train") if augment is None else bool(augment)
         self.mirror_prob = float(mirror_prob)
+        self.rotate_about_z = bool(rotate_about_z)
         self.views = views if views is not None else _views_of(self.root)  # None: count the files per item
         self.sample_ids = self._read_index()
         self.epoch = 0
@@ -151,6 +155,9 @@ class BranchDataset(Dataset):
         if self.augment and flips.any():
             sign = np.array([-1.0 if flips[0] else 1.0, -1.0 if flips[1] else 1.0, 1.0])  # never z
             partial, complete, centers = partial * sign, complete * sign, centers * sign
+        if self.augment and self.rotate_about_z:
+            turn = _about_z(rng.uniform(0.0, 2.0 * np.pi))
+            partial, complete, centers = partial @ turn.T, complete @ turn.T, centers @ turn.T
         norm = normalization_from_partial(partial)
         f32 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))  # noqa: E731
         return {
@@ -163,6 +170,12 @@ class BranchDataset(Dataset):
             "view": torch.tensor(view, dtype=torch.int64),
             "sample_id": sid,
         }
+
+
+def _about_z(angle_rad: float) -> np.ndarray:
+    """Rotation (3, 3) by angle_rad about +z."""
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def collate(items: list[dict]) -> dict:

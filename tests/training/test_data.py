@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -188,6 +190,31 @@ def test_mirror_is_shared_and_never_flips_z(dataset_root):
             np.testing.assert_allclose(a["skeleton_radii"].numpy() * a["scale"].item(),
                                        p["skeleton_radii"].numpy() * p["scale"].item(), atol=1e-6)
     assert signs_seen == {(1.0, 1.0, 1.0), (-1.0, 1.0, 1.0), (1.0, -1.0, 1.0), (-1.0, -1.0, 1.0)}
+
+
+def test_rotation_about_z_is_one_turn_shared_by_partial_complete_and_skeleton(dataset_root):
+    mirrored = BranchDataset(dataset_root, "train", augment=True)
+    turned = BranchDataset(dataset_root, "train", augment=True, rotate_about_z=True)
+    angles = []
+    for epoch in range(4):
+        mirrored.set_epoch(epoch)
+        turned.set_epoch(epoch)
+        for i in range(len(mirrored)):
+            m, t = mirrored[i], turned[i]
+            assert int(m["view"]) == int(t["view"])  # the same view, subset and mirror, then turned
+            mp, tp = _metres(m, "partial").numpy(), _metres(t, "partial").numpy()
+            np.testing.assert_allclose(tp[:, 2], mp[:, 2], atol=1e-5)  # z is up: never turned
+            # The turn that takes the mirrored partial's x, y to the turned one's, least squares.
+            (c, s), *_ = np.linalg.lstsq(np.column_stack([mp[:, 0], -mp[:, 1]]), tp[:, 0], rcond=None)
+            assert math.hypot(c, s) == pytest.approx(1.0, abs=1e-4)
+            turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+            for key in ("partial", "complete", "skeleton"):
+                np.testing.assert_allclose(_metres(t, key).numpy(), _metres(m, key).numpy() @ turn.T, atol=2e-5)
+            np.testing.assert_allclose(_metres(t, "skeleton_radii").numpy(), _metres(m, "skeleton_radii").numpy(),
+                                       atol=1e-6)
+            angles.append(math.degrees(math.atan2(s, c)) % 360.0)
+    assert np.ptp(angles) > 90.0  # turns differ between items and epochs
+    assert not BranchDataset(dataset_root, "val", rotate_about_z=True).augment  # validation is never turned
 
 
 def test_augmentation_defaults_to_train_only(dataset_root):
