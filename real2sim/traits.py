@@ -256,7 +256,8 @@ def _circle_consensus(p: np.ndarray, trials: int = 40) -> np.ndarray | None:
     d = np.where(valid, d, 1.0)
     sa, sb, sc = (a * a).sum(axis=1), (b * b).sum(axis=1), (c * c).sum(axis=1)
     centres = np.column_stack([sa * (b[:, 1] - c[:, 1]) + sb * (c[:, 1] - a[:, 1]) + sc * (a[:, 1] - b[:, 1]),
-                               sa * (c[:, 0] - b[:, 0]) + sb * (a[:, 0] - c[:, 0]) + sc * (b[:, 0] - a[:, 0])]) / d[:, None]
+                               sa * (c[:, 0] - b[:, 0]) + sb * (a[:, 0] - c[:, 0]) + sc * (b[:, 0] - a[:, 0])])
+    centres /= d[:, None]
     radii = np.linalg.norm(a - centres, axis=1)
     valid &= radii <= extent  # a near-straight arc: no real circle
     near = np.abs(np.linalg.norm(p[None, :, :] - centres[:, None, :], axis=2) - radii[:, None]) <= np.maximum(

@@ -67,7 +67,8 @@ class BranchDataset(Dataset):
     mirror acts in metres before normalising, so ``center``/``scale`` invert to the mirrored
     metres. With ``rotate_about_z`` the augmented item is then turned about the vertical axis
     through the junction by an angle uniform in [0, 360) degrees, drawn after the mirror so that
-    the view, subset and mirror stay those of an item without it. Nothing is cached: each item reads its files (memory stays flat with dataset size).
+    the view, subset and mirror stay those of an item without it. Nothing is cached: each item
+    reads its files (memory stays flat with dataset size).
     """
 
     def __init__(self, root, split: str = "train", points: int = INPUT_POINTS, *, seed: int = 0,
