@@ -27,13 +27,22 @@ class DatasetRun:
     dataset: DatasetConfig
     seed: int
     engine: str
+    # Val and test drawn among the first N trees as an N-tree dataset draws them, the rest all
+    # train: a grown training set is then evaluated on the same trees as the N-tree dataset.
+    held_out_from_first: int | None = None
 
     def parameters(self) -> dict:
         return {"build": asdict(self.build), "dataset": asdict(self.dataset), "engine": self.engine}
 
     def plan(self, jobs: list[TreeJob]) -> dict:
         """The plan of this run: views, seed, parameters and the split by tree."""
-        split = assign_splits([j.spheres.tree_id for j in jobs], self.dataset.split_fractions, self.seed)
+        tree_ids = [j.spheres.tree_id for j in jobs]
+        first = len(tree_ids) if self.held_out_from_first is None else self.held_out_from_first
+        if not 1 <= first <= len(tree_ids):
+            raise ValueError(f"held-out trees drawn from the first {first} of {len(tree_ids)} trees: "
+                             f"must be 1 to {len(tree_ids)}")
+        split = assign_splits(tree_ids[:first], self.dataset.split_fractions, self.seed)
+        split.update({tree_id: "train" for tree_id in tree_ids[first:]})
         return {"views": self.dataset.views, "seed": self.seed, "parameters": self.parameters(), "split": split}
 
     def start(self, jobs: list[TreeJob]) -> dict:

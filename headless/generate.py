@@ -56,6 +56,9 @@ def parse_arguments(arguments: list[str]) -> argparse.Namespace:
     dataset.add_argument("--angular-step-deg", type=float, help="scanner angular step (default: the instrument's)")
     dataset.add_argument("--engine", choices=("auto", "embree", "bvhtree"), default="auto", help="ray caster")
     dataset.add_argument("--name", help="dataset name, for the PCN index <name>.json (default: the --out folder name)")
+    dataset.add_argument("--held-out-from-first", type=int, metavar="N",
+                         help="draw val and test among the first N trees as an N-tree dataset would, and put "
+                              "every later tree in train (grow the training set, keep the evaluation trees)")
     dataset.add_argument("--merge", action="store_true", help="only merge finished trees into manifest and index")
     parser.add_argument("--workers", type=int, default=1, help="processes building trees in parallel")
     parser.add_argument("--shard", help="i/n: build only every n-th tree from the i-th (cluster array jobs); "
@@ -70,6 +73,8 @@ def parse_arguments(arguments: list[str]) -> argparse.Namespace:
     args.worker_part = _part(parser, "--worker-part", args.worker_part)
     if args.merge and args.views is None:
         parser.error("--merge needs --views (and the other dataset settings of the run)")
+    if args.held_out_from_first is not None and args.views is None:
+        parser.error("--held-out-from-first needs --views")
     return args
 
 
@@ -178,7 +183,8 @@ def _dataset_run(args: argparse.Namespace, config: BuildConfig):
     from real2sim.dataset_config import preset_config
 
     dataset = preset_config(args.preset, args.views, args.angular_step_deg, args.instrument)
-    return DatasetRun(layout_for(args.out, args.name, dataset), config, dataset, args.seed, args.engine)
+    return DatasetRun(layout_for(args.out, args.name, dataset), config, dataset, args.seed, args.engine,
+                      args.held_out_from_first)
 
 
 def _merge(dataset_run) -> int:
