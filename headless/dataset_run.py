@@ -39,8 +39,7 @@ class DatasetRun:
         tree_ids = [j.spheres.tree_id for j in jobs]
         first = len(tree_ids) if self.held_out_from_first is None else self.held_out_from_first
         if not 1 <= first <= len(tree_ids):
-            raise ValueError(f"held-out trees drawn from the first {first} of {len(tree_ids)} trees: "
-                             f"must be 1 to {len(tree_ids)}")
+            raise ValueError(f"--held-out-from-first {first}: must be 1 to {len(tree_ids)}, the number of trees")
         split = assign_splits(tree_ids[:first], self.dataset.split_fractions, self.seed)
         split.update({tree_id: "train" for tree_id in tree_ids[first:]})
         return {"views": self.dataset.views, "seed": self.seed, "parameters": self.parameters(), "split": split}

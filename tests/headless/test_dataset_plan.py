@@ -44,7 +44,7 @@ def test_without_the_option_every_tree_can_be_held_out(tmp_path):
 
 @pytest.mark.parametrize("first", [0, 37])
 def test_a_count_outside_the_trees_is_refused(tmp_path, first):
-    with pytest.raises(ValueError, match=f"first {first} of 36 trees"):
+    with pytest.raises(ValueError, match=f"--held-out-from-first {first}: must be 1 to 36"):
         dataset_run(tmp_path, first).plan(jobs_of(36))
 
 
