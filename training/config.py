@@ -49,7 +49,7 @@ class TrainSettings:
 @dataclass(frozen=True)
 class LossSettings:
     """Weights of L_J = cd_coarse CD(coarse) + cd_dense CD(dense) + denoise + repulsion L_R + gan L_G + skeleton L_S
-    + variance L_V + surface + balance, and how many points the chamfer and repulsion terms see."""
+    + variance L_V + surface + balance + interior, and how many points the chamfer and repulsion terms see."""
 
     cd_coarse: float = 1.0
     cd_dense: float = 1.0
@@ -82,6 +82,11 @@ class LossSettings:
     # toward the scanned side of the axis, but at 2 (run 18, docs/training.md) they sat further
     # toward it and every trait measured worse.
     balance: float = 0.0
+    # Stage 2, any variant: mean depth past (1 - interior_margin) radii inside the true surface of the
+    # coarse and dense points near the axis (losses.interior_loss). Not in the paper (0 keeps it off):
+    # one-sided, it pushes out the points that fill thick branches' tubes and leaves the surface alone.
+    interior: float = 0.0
+    interior_margin: float = 0.2
     # Points drawn at random (per step) from the dense output and the complete cloud for the chamfer
     # and repulsion terms; 0 = all. Chamfer on 16384 x 16384 is most of a CPU step.
     cd_points: int = 0
@@ -93,6 +98,8 @@ class LossSettings:
     def __post_init__(self) -> None:
         if self.variance_near_only and not self.variance_uses_radii:
             raise ValueError("variance_near_only needs variance_uses_radii = true (the offsets are from the radii)")
+        if not 0.0 <= self.interior_margin < 1.0:
+            raise ValueError(f"interior_margin must be in [0, 1), got {self.interior_margin}")
 
 
 @dataclass(frozen=True)

@@ -311,6 +311,29 @@ def surface_loss(points: Tensor, skeleton: Tensor, skeleton_radii: Tensor, reach
         return _near_mean(offset.abs(), near).mean()
 
 
+def interior_loss(points: Tensor, skeleton: Tensor, skeleton_radii: Tensor, reach: float, margin: float) -> Tensor:
+    """Per sample, mean over the points near the true axis of how far each lies deeper than (1 - margin) radii; batch mean.
+
+    ``points`` (B, N, 3) predicted, ``skeleton`` (B, S, 3) ground-truth centres, ``skeleton_radii``
+    (B, S), ``margin`` a fraction of the local radius; near as in
+    :func:`training.ops.surface_offsets`. One-sided, unlike :func:`surface_loss`: a point on or
+    outside the surface, or less than margin radii inside it, adds 0, so only points filling the
+    tube are pushed out. Completions of thick branches put a fifth of their points near the base
+    inside 0.7 radii (docs/training.md, session 20); the chamfer scores such a point only by its
+    distance to the nearest surface point, and a circle fit reads the blob as a thin branch.
+    Normalised units; a sample with no point near its axis adds 0.
+    """
+    _check_points("points", points)
+    _check_points("skeleton", skeleton)
+    if not 0.0 <= margin < 1.0:
+        raise ValueError(f"interior_loss: margin must be in [0, 1), got {margin}")
+    with _full_precision(points):
+        r = _radii("skeleton_radii", skeleton_radii, *skeleton.shape[:2])
+        perp_vector, index, near = ops.axis_offsets(_f32(points), _f32(skeleton), r, reach)
+        depth = torch.relu((1.0 - margin) * r.detach().gather(1, index) - _safe_sqrt((perp_vector ** 2).sum(-1)))
+        return _near_mean(depth, near).mean()
+
+
 def balance_loss(points: Tensor, skeleton: Tensor, skeleton_radii: Tensor, reach: float) -> Tensor:
     """Per sample, the RMS over near points of their centre's mean perpendicular offset from the true axis; batch mean.
 

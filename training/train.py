@@ -29,7 +29,7 @@ from training.config import ConfigError, TrainingConfig, config_from_checkpoint,
 
 CHECKPOINT_FORMAT = 1
 LOG_TERMS = ("cd_coarse", "cd_dense", "denoise", "repulsion", "skeleton", "gan", "variance", "discriminator",
-             "surface", "balance")
+             "surface", "balance", "interior")
 LOG_COLUMNS = ("epoch", "stage", "lr", "train_total", "train_cd_dense", "val_cd_l1_x1000", "seconds",
                *(f"train_{term}" for term in LOG_TERMS if term != "cd_dense"))
 
@@ -118,6 +118,10 @@ def generator_losses(outputs: dict, batch: dict, run: Run, epoch: int) -> dict[s
         # The dense output only: a few coarse points per centre would be pulled onto the axis.
         terms["balance"] = w.balance * losses.balance_loss(outputs["dense"], batch["skeleton"], batch["skeleton_radii"],
                                                            w.surface_reach)
+    if w.interior > 0 and run.stage == 2:
+        terms["interior"] = w.interior * sum(
+            losses.interior_loss(points, batch["skeleton"], batch["skeleton_radii"], w.surface_reach, w.interior_margin)
+            for points in (outputs["coarse"], dense_for_cd))
     terms["total"] = sum(terms.values())
     return terms
 

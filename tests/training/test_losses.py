@@ -366,6 +366,61 @@ def test_surface_ignores_points_off_the_branch_and_is_batch_independent():
     assert losses.surface_loss(points, far, radii, 1.5).item() == 0.0
 
 
+def _scaled_rings(points, skeleton, scales):
+    """A _branch cloud with each point moved toward its own skeleton point by a factor (N,) of its radius."""
+    foot = skeleton[0].repeat_interleave(points.shape[1] // skeleton.shape[1], dim=0)
+    return (foot + scales[:, None] * (points[0] - foot)).unsqueeze(0)
+
+
+def test_interior_is_zero_on_and_outside_the_surface_and_within_the_margin():
+    points, skeleton, radii = _branch(lambda t: 0.06 - 0.04 * t)
+    assert losses.interior_loss(points, skeleton, radii, 1.5, 0.2).item() < 1e-7
+    for scale in (0.85, 1.2, 1.45):  # inside the margin, outside the surface, far outside but near
+        moved = _scaled_rings(points, skeleton, torch.full((points.shape[1],), scale))
+        assert losses.interior_loss(moved, skeleton, radii, 1.5, 0.2).item() < 1e-7
+    assert losses.surface_loss(_scaled_rings(points, skeleton, torch.full((points.shape[1],), 1.2)),
+                               skeleton, radii, 1.5).item() > 1e-3  # what the two-sided term sees there
+
+
+def test_interior_matches_a_brute_force_depth_and_pushes_only_the_filling_points_out():
+    points, skeleton, radii = _branch(lambda t: 0.06 - 0.04 * t)
+    count = points.shape[1]
+    scales = torch.tensor(np.random.default_rng(4).uniform(0.0, 1.3, count), dtype=torch.float32)
+    filled = _scaled_rings(points, skeleton, scales)
+    own_radius = radii[0].repeat_interleave(count // skeleton.shape[1]).double()
+    expected = torch.relu((0.8 - scales.double()) * own_radius).mean().item()  # every point is near its axis
+    assert expected > 1e-3
+    assert losses.interior_loss(filled, skeleton, radii, 1.5, 0.2).item() == pytest.approx(expected, rel=1e-4)
+    shuffled = torch.randperm(skeleton.shape[1], generator=torch.Generator().manual_seed(0))
+    assert losses.interior_loss(filled, skeleton[:, shuffled], radii[:, shuffled], 1.5, 0.2).item() == \
+        pytest.approx(expected, rel=1e-4)
+    two = losses.interior_loss(_twice(filled), _twice(skeleton), _twice(radii), 1.5, 0.2).item()
+    assert two == pytest.approx(expected, rel=1e-6)
+    p = filled.clone().requires_grad_(True)
+    losses.interior_loss(p, skeleton, radii, 1.5, 0.2).backward()
+    foot = skeleton[0].repeat_interleave(count // skeleton.shape[1], dim=0)
+    outward = filled[0] - foot
+    deep, shallow = scales < 0.79, scales > 0.81
+    assert ((p.grad[0][deep] * outward[deep]).sum(1) < 0).all()  # descending moves every filling point out
+    assert (p.grad[0][shallow] == 0).all()
+
+
+def test_interior_ignores_points_off_the_branch_and_refuses_a_bad_margin():
+    points, skeleton, radii = _branch(lambda t: np.full_like(t, 0.02))
+    axis = (skeleton[0, -1] - skeleton[0, 0]) / torch.linalg.norm(skeleton[0, -1] - skeleton[0, 0])
+    past_tip = skeleton[0, -1] + 0.05 * axis  # on the axis line, past the end: not near
+    extra = torch.cat([points[0], past_tip[None]]).unsqueeze(0)
+    assert losses.interior_loss(extra, skeleton, radii, 1.5, 0.2).item() < 1e-7
+    far = (skeleton + 1.0).expand(1, -1, -1)
+    assert losses.interior_loss(points, far, radii, 1.5, 0.2).item() == 0.0
+    with pytest.raises(ValueError, match="margin"):
+        losses.interior_loss(points, skeleton, radii, 1.5, 1.0)
+    from training.config import ConfigError, config_from_dict
+
+    with pytest.raises(ConfigError, match=r"bad.toml: \[loss\]: interior_margin"):
+        config_from_dict({"loss": {"interior_margin": 1.5}}, "bad.toml")
+
+
 def _half_tube(points, skeleton, side):
     """The points of a _branch cloud on one side (unit vector side (3,)) of its axis."""
     foot = skeleton[0].repeat_interleave(points.shape[1] // skeleton.shape[1], dim=0)
