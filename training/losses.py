@@ -318,7 +318,7 @@ def interior_loss(points: Tensor, skeleton: Tensor, skeleton_radii: Tensor, reac
     (B, S), ``margin`` a fraction of the local radius; near as in
     :func:`training.ops.surface_offsets`. One-sided, unlike :func:`surface_loss`: a point on or
     outside the surface, or less than margin radii inside it, adds 0, so only points filling the
-    tube are pushed out. Completions of thick branches put a fifth of their points near the base
+    tube are pushed out. Completions of thick branches put 14-18 % of their points near the base
     inside 0.7 radii (docs/training.md, session 20); the chamfer scores such a point only by its
     distance to the nearest surface point, and a circle fit reads the blob as a thin branch.
     Normalised units; a sample with no point near its axis adds 0.
