@@ -61,3 +61,40 @@ def cut_score(predicted_cuts: list[set], true_cuts: list[set]) -> CutScore:
         raise ValueError(f"{len(predicted_cuts)} predicted trees for {len(true_cuts)} true ones")
     hits = sum(len(p & t) for p, t in zip(predicted_cuts, true_cuts))
     return CutScore(hits, sum(map(len, predicted_cuts)), sum(map(len, true_cuts)))
+
+
+@dataclass(frozen=True)
+class PairedDifference:
+    """Mean of a paired difference (a - b) over cases, and its 95 % interval from resampling whole trees."""
+
+    mean: float
+    low: float
+    high: float
+    cases: int
+    trees: int
+
+
+def tree_bootstrap_difference(a: np.ndarray, b: np.ndarray, trees: np.ndarray, resamples: int = 2000,
+                              seed: int = 0, level: float = 0.95) -> PairedDifference:
+    """Mean of a - b over cases (k,) with the percentile interval of ``level`` from tree-clustered bootstrap resamples.
+
+    Cases of one tree are not independent (its branches share a scan and a grower's habit), so each resample
+    draws whole trees (trees (k,), any labels) with replacement and weights every case of a drawn tree once per draw.
+    """
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    trees = np.asarray(trees)
+    if not a.shape == b.shape == trees.shape or a.ndim != 1:
+        raise ValueError(f"a, b and trees must be (k,) alike, got {a.shape}, {b.shape}, {trees.shape}")
+    if len(a) == 0:
+        raise ValueError("no cases to compare")
+    if not 0 < level < 1:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    labels, tree_of_case = np.unique(trees, return_inverse=True)
+    difference_sum = np.bincount(tree_of_case, weights=a - b, minlength=len(labels))
+    case_count = np.bincount(tree_of_case, minlength=len(labels)).astype(np.float64)
+    draws = np.random.default_rng(seed).integers(0, len(labels), size=(resamples, len(labels)))
+    times_drawn = np.zeros((resamples, len(labels)))
+    np.add.at(times_drawn, (np.arange(resamples)[:, None], draws), 1.0)
+    means = (times_drawn @ difference_sum) / (times_drawn @ case_count)
+    low, high = np.percentile(means, [50 * (1 - level), 50 * (1 + level)])
+    return PairedDifference(float(np.mean(a - b)), float(low), float(high), len(a), len(labels))
