@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import fnmatch
 import io
 import json
 import subprocess
@@ -105,6 +106,7 @@ MODEL_ROWS = (
 # scan cannot about as well as the scan measures the others, but worse where the scan can.
 SCAN_FIRST_ROWS = tuple(Row(f"{row.name}, scan first", "scan-first", completes=row.name) for row in MODEL_ROWS)
 ROWS = (BASELINE, *MODEL_ROWS, *SCAN_FIRST_ROWS, Row("Ground truth (complete)", "complete"))
+ALL_SPLITS = "all"  # test_branches: every split of a dataset at once
 GENERATORS = {"fb": "tall-spindle", "nb": "nozeran"}
 
 
@@ -194,13 +196,21 @@ class TestBranch:
     truth: BranchTraits
 
 
-def test_branches(dataset: Path, options: TraitOptions, split: str = "test") -> list[TestBranch]:
-    """Every branch of one split (test by default) of a dataset with its true traits, in tree then branch order."""
+def test_branches(dataset: Path, options: TraitOptions, split: str = "test",
+                  tree_patterns: tuple[str, ...] = ()) -> list[TestBranch]:
+    """Every branch of one split (test by default; "all": every split) of a dataset with its true traits.
+
+    tree_patterns: shell-style patterns of tree ids (fnmatch); when given, only trees matching one are read.
+    Branches come in manifest tree order, then branch order.
+    """
     layout = read_layout(dataset)
     manifest = json.loads((dataset / "manifest.json").read_text())
     branches = []
     for tree in manifest["trees"]:
-        if tree["split"] != split:
+        tree_split = tree["split"]
+        if split not in (tree_split, ALL_SPLITS):
+            continue
+        if tree_patterns and not any(fnmatch.fnmatchcase(tree["tree_id"], p) for p in tree_patterns):
             continue
         folder = dataset / "trees" / tree["tree_id"]
         record = json.loads((folder / "tree.json").read_text())
@@ -209,15 +219,16 @@ def test_branches(dataset: Path, options: TraitOptions, split: str = "test") -> 
         for sample_id in tree["samples"]:
             branch = origins[sample_id]
             origin = np.asarray(branch["origin_m"], dtype=np.float64)
-            skeleton = np.load(layout.skeleton_path(split, sample_id))
+            skeleton = np.load(layout.skeleton_path(tree_split, sample_id))
             trunk_local = trunk.centers_m - origin
             truth = reference_branch_traits(skeleton["centers"], skeleton["radii"], trunk_local, trunk.radii_m, options)
             branches.append(TestBranch(
                 sample_id, tree["tree_id"], int(branch["branch_id"]), origin,
-                [layout.partial_path(split, sample_id, v) for v in range(manifest["views"])],
-                layout.complete_path(split, sample_id), trunk_local, trunk.radii_m, truth))
+                [layout.partial_path(tree_split, sample_id, v) for v in range(manifest["views"])],
+                layout.complete_path(tree_split, sample_id), trunk_local, trunk.radii_m, truth))
     if not branches:
-        raise RuntimeError(f"{dataset}: the {split} split holds no branches (too few trees for a {split} tree?)")
+        which = f" of trees {', '.join(tree_patterns)}" if tree_patterns else ""
+        raise RuntimeError(f"{dataset}: the {split} split holds no branches{which} (too few trees for a {split} tree?)")
     return branches
 
 

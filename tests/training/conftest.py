@@ -62,3 +62,17 @@ def write_branch_dataset(root: Path, trees: int = 3, branches: int = 2, views: i
 @pytest.fixture(scope="session")
 def branch_dataset(tmp_path_factory) -> Path:
     return write_branch_dataset(tmp_path_factory.mktemp("data") / "tubes")
+
+
+# Not marked `blender`: the datasets are built with bpy in a subprocess (the fixture skips without it), and the
+# Blender side of the loop is covered on both bpy versions by tests/headless; this runs once, on the main venv.
+@pytest.fixture(scope="session")
+def report(tmp_path_factory) -> Path:
+    """A finished Sim2Real report on the tiny budget: OUT with data/fb, models/SLUG/model.onnx and branches.csv."""
+    for module in ("bpy", "torch", "onnxruntime", "matplotlib"):
+        pytest.importorskip(module)
+    from training.sim2real_report import main
+
+    out = tmp_path_factory.mktemp("report") / "tiny"
+    assert main(["--budget", "tiny", "--out", str(out)]) == 0
+    return out

@@ -16,16 +16,7 @@ pytest.importorskip("matplotlib")
 from real2sim.traits import measure_branch  # noqa: E402
 from training.sim2real_report import ROWS, SUMMARY_COLUMNS, ReportConfigError, load_report_config, main  # noqa: E402
 
-# Not marked `blender`: the datasets are built with bpy in a subprocess (the fixture skips without it), and the
-# Blender side of the loop is covered on both bpy versions by tests/headless; this runs once, on the main venv.
-
-
-@pytest.fixture(scope="module")
-def report(tmp_path_factory):
-    pytest.importorskip("bpy")
-    out = tmp_path_factory.mktemp("report") / "tiny"
-    assert main(["--budget", "tiny", "--out", str(out)]) == 0
-    return out
+# The `report` fixture (tests/training/conftest.py) runs the tiny report once per session.
 
 
 def _summary(out):
