@@ -1,0 +1,131 @@
+"""Paired trait comparison of models against the scan: the pairing, the size classes, the cache and the CLI."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+pytest.importorskip("onnxruntime")
+
+from real2sim.traits import BranchTraits  # noqa: E402
+from training.compare_traits import Readings, compare, main, model_label  # noqa: E402
+from training import sim2real_report  # noqa: E402  (the module: pytest would collect its test_branches)
+from training.sim2real_report import load_report_config  # noqa: E402
+
+
+def _branch(tree: str, index: int, diameter_mm: float, angle_deg: float | None) -> sim2real_report.TestBranch:
+    return sim2real_report.TestBranch(f"{tree}_b{index:03d}", tree, index, np.zeros(3), [], Path("unused"),
+                                      np.zeros((2, 3)), np.ones(2),
+                                      BranchTraits(diameter_mm=diameter_mm, crotch_angle_deg=angle_deg))
+
+
+def test_a_view_counts_only_where_the_truth_and_every_reading_measure():
+    branches = [_branch("t1", 0, 10.0, 50.0), _branch("t1", 1, 20.0, None), _branch("t2", 0, 30.0, 60.0)]
+    nan = np.nan
+    scan = Readings("scan", np.array([[12.0, 14.0], [21.0, nan], [33.0, 26.0]]),
+                    np.array([[55.0, 40.0], [50.0, 50.0], [nan, 62.0]]), np.ones((3, 2)))
+    model = Readings("m", np.array([[11.0, nan], [18.0, 19.0], [29.0, 30.0]]),
+                     np.array([[52.0, 50.0], [50.0, 50.0], [61.0, 58.0]]), np.full((3, 2), 2.0))
+    result = compare([scan, model], branches)
+    # diameter: (0, 1) is lost to the model, (1, 1) to the scan; angle: branch 1 has no true angle, (2, 0) no scan
+    assert result["paired"] == {"diameter_mm": 4, "crotch_angle_deg": 3}
+    scan_row, model_row = result["rows"]
+    assert scan_row["diameter_mm"]["mae"] == pytest.approx((2 + 1 + 3 + 4) / 4)
+    assert scan_row["diameter_mm"]["bias"] == pytest.approx((2 + 1 + 3 - 4) / 4)
+    assert model_row["diameter_mm"]["mae"] == pytest.approx((1 + 2 + 1 + 0) / 4)
+    assert model_row["crotch_angle_deg"]["mae"] == pytest.approx((2 + 0 + 2) / 3)
+    by_size = model_row["diameter_by_size"]
+    assert list(by_size) == ["<15 mm", "15-25 mm", ">=25 mm"]
+    assert [s["cases"] for s in by_size.values()] == [1, 1, 2]
+    assert by_size[">=25 mm"]["bias"] == pytest.approx(-0.5)
+    assert model_row["cd_l1_x1000"] == 2.0
+    (difference,) = result["differences"]
+    assert (difference["a"], difference["b"]) == ("m", "scan")
+    assert difference["diameter_mm"]["mean"] == pytest.approx(1.0 - 2.5)
+    assert difference["diameter_mm"]["trees"] == 2
+
+
+def test_models_are_compared_with_the_scan_and_with_the_first_model():
+    branches = [_branch(f"t{i}", 0, 10.0, 50.0) for i in range(3)]
+    readings = [Readings(name, np.full((3, 1), 10.0 + k), np.full((3, 1), 50.0 - k), np.zeros((3, 1)))
+                for k, name in enumerate(("scan", "a", "b"))]
+    pairs = [(d["a"], d["b"], d["diameter_mm"]["mean"]) for d in compare(readings, branches)["differences"]]
+    assert pairs == [("a", "scan", 1.0), ("b", "scan", 2.0), ("b", "a", 1.0)]
+
+
+def test_a_models_name_is_its_run_folder():
+    assert model_label(Path("runs/small_interior/model.onnx")) == "small_interior"
+    assert model_label(Path("exports/r24.onnx")) == "r24"
+
+
+def test_branches_of_all_splits_and_of_chosen_trees(report):
+    dataset = report / "data" / "fb"
+    manifest = json.loads((dataset / "manifest.json").read_text())
+    options = load_report_config("tiny").traits
+    every = sim2real_report.test_branches(dataset, options, "all")
+    assert [b.sample_id for b in every] == [s for t in manifest["trees"] for s in t["samples"]]
+    first = manifest["trees"][0]
+    chosen = sim2real_report.test_branches(dataset, options, "all", (first["tree_id"],))
+    assert {b.tree_id for b in chosen} == {first["tree_id"]}
+    assert all(f"/{first['split']}/" in str(b.complete_path) for b in chosen)
+    with pytest.raises(RuntimeError, match="no branches of trees nonesuch"):
+        sim2real_report.test_branches(dataset, options, "all", ("nonesuch",))
+
+
+def test_the_comparison_reads_as_the_report_does_and_reuses_its_readings(report, tmp_path, capsys):
+    models = [report / "models" / slug / "model.onnx" for slug in ("joint-gsv-fb", "adapointr-fb")]
+    out = tmp_path / "comparison"
+    args = ["--data", str(report / "data" / "fb"), "--models", *map(str, models), "--views", "1", "--every", "3",
+            "--budget", "tiny", "--out", str(out)]
+    assert main(args) == 0
+    result = json.loads((out / "comparison.json").read_text())
+    assert [r["name"] for r in result["rows"]] == ["scan", "joint-gsv-fb", "adapointr-fb"]
+    assert [(d["a"], d["b"]) for d in result["differences"]] == [
+        ("joint-gsv-fb", "scan"), ("adapointr-fb", "scan"), ("adapointr-fb", "joint-gsv-fb")]
+    assert "| joint-gsv-fb |" in (out / "comparison.md").read_text()
+
+    # The same model, branches and options as the report's Joint-GSV-FB row read the same traits.
+    branches = sim2real_report.test_branches(report / "data" / "fb", load_report_config("tiny").traits)[::3]
+    reported = {(r["row"], r["tree_id"], r["branch_id"]): r for r in csv.DictReader((report / "branches.csv").open())
+                if r["view"] == "0"}
+    stored = np.load(out / "readings" / "joint-gsv-fb.npz")
+    scan = np.load(out / "readings" / "scan.npz")
+    for i, branch in enumerate(branches):
+        for row, readings in (("Joint-GSV-FB", stored), ("Baseline (raw partial)", scan)):
+            expected = reported[(row, branch.tree_id, str(branch.branch_id))]["diameter_mm"]
+            value = readings["diameter_mm"][i, 0]
+            assert (np.isnan(value) if expected == "" else value == pytest.approx(float(expected), abs=1e-3))
+
+    stamps = [p.stat().st_mtime_ns for p in sorted((out / "readings").glob("*.npz"))]
+    capsys.readouterr()
+    assert main(args) == 0
+    assert capsys.readouterr().out.count("reusing") == 3
+    assert [p.stat().st_mtime_ns for p in sorted((out / "readings").glob("*.npz"))] == stamps
+    assert json.loads((out / "comparison.json").read_text())["rows"] == result["rows"]
+    assert main([*args[:-2], "--every", "2", "--out", str(out)]) == 0  # other branches: measured again
+    assert "reusing" not in capsys.readouterr().out
+
+
+def test_bad_arguments_are_refused_with_the_file_and_the_problem(report, tmp_path, capsys):
+    data = str(report / "data" / "fb")
+    model = report / "models" / "joint-gsv-fb" / "model.onnx"
+    cases = [
+        (["--data", str(tmp_path), "--models", str(model)], "no manifest.json"),
+        (["--data", data, "--models", str(tmp_path / "absent.onnx")], "absent.onnx: no such model file"),
+        (["--data", data, "--models", str(model), str(model)], "is taken"),
+        (["--data", data, "--models", str(model), "--trees", "nonesuch*"], "no branches of trees nonesuch*"),
+        (["--data", data, "--models", str(model), "--views", "9"], "--views must be 1 to 2"),
+        (["--data", data, "--models", str(model), "--every", "0"], "--every must be at least 1"),
+    ]
+    for args, message in cases:
+        assert main([*args, "--out", str(tmp_path / "out")]) == 1
+        assert message in capsys.readouterr().err
+    not_a_model = tmp_path / "model.onnx"
+    not_a_model.write_bytes(b"not onnx")
+    assert main(["--data", data, "--models", str(not_a_model), "--views", "1", "--out", str(tmp_path / "out")]) == 1
+    assert str(not_a_model) in capsys.readouterr().err

@@ -1,0 +1,259 @@
+"""Compare ONNX models' trait readings with the scan's on any branches of a dataset, paired, with tree-bootstrap intervals.
+
+    python -m training.compare_traits --data DIR --models RUN/model.onnx [MORE.onnx ...]
+        [--split test|val|train|all] [--trees PATTERN ...] [--every N] [--views V] [--out DIR]
+
+Every reading measures the same views of the same branches: the scan is the raw partial, a model
+is the median over its mirrored completions (as in the Sim2Real report, whose budget file says how
+branches are measured). Errors are paired: a view counts for a trait only where the truth, the scan
+and every model measure it. Intervals resample whole trees, since one tree's branches are not
+independent. Each reading's traits are kept under OUT/readings, keyed by the model file's hash and
+the branches read, so a rerun, or a rerun with one more model, measures only what is new.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import io
+import json
+import sys
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from onnx_export.runtime import BranchCompleter, ModelCompatibilityError
+from real2sim.atomic import atomic_write_bytes
+from real2sim.scan_realism import class_labels, diameter_class
+from real2sim.trait_metrics import PairedDifference, tree_bootstrap_difference
+from training.sim2real_report import (ALL_SPLITS, BASELINE, ReportConfig, ReportConfigError, Row, TestBranch,
+                                      load_report_config, measure_row, test_branches)
+
+SCAN = "scan"
+TRAIT_UNITS = {"diameter_mm": "mm", "crotch_angle_deg": "deg"}
+
+
+@dataclass(frozen=True)
+class ComparisonSettings:
+    """How errors are grouped and how their intervals are drawn."""
+
+    # Branch diameter classes (mm) of the table: thin shoots, the pruning rules' range, thick limbs.
+    size_edges_mm: tuple[float, ...] = (15.0, 25.0)
+    resamples: int = 2000
+    seed: int = 0
+
+
+@dataclass
+class Readings:
+    """One reading's traits and CD-l1 x 1000 of every (branch, view), NaN where it cannot measure."""
+
+    name: str
+    diameter_mm: np.ndarray  # (B, V)
+    crotch_angle_deg: np.ndarray  # (B, V)
+    cd_l1_x1000: np.ndarray  # (B, V)
+
+
+def model_label(path: Path) -> str:
+    """A model's name in the table: its run folder for RUN/model.onnx, else the file's stem."""
+    return path.parent.name if path.stem == "model" and path.parent.name else path.stem
+
+
+def reading_key(model: Path | None, branches: list[TestBranch], views: int, config: ReportConfig) -> str:
+    """A hash of everything a reading's numbers depend on: the model's bytes, the branches, views and options."""
+    digest = hashlib.sha256()
+    if model is not None:
+        digest.update(model.read_bytes())
+    digest.update(json.dumps([[b.sample_id for b in branches], views, asdict(config.traits),
+                              asdict(config.completion) if model is not None else None], default=str).encode())
+    return digest.hexdigest()
+
+
+def _as_array(measurements, branches: list[TestBranch], views: int, attribute: str) -> np.ndarray:
+    index = {b.sample_id: i for i, b in enumerate(branches)}
+    values = np.full((len(branches), views), np.nan)
+    for m in measurements:
+        value = getattr(m.traits, attribute) if attribute in TRAIT_UNITS else getattr(m, attribute)
+        values[index[m.branch.sample_id], m.view] = np.nan if value is None else value
+    return values
+
+
+def measure_readings(name: str, model: Path | None, branches: list[TestBranch], views: int, config: ReportConfig,
+                     threads: int = 1, workers: int = 1) -> Readings:
+    """One reading (the scan when model is None) of the first views views of every branch."""
+    row = BASELINE if model is None else Row(name, "model")
+    measurements = measure_row(row, branches, views, model, config.traits, threads, workers, config.completion)
+    return Readings(name, *(_as_array(measurements, branches, views, a)
+                            for a in ("diameter_mm", "crotch_angle_deg", "cd_l1_x1000")))
+
+
+def cached_readings(name: str, model: Path | None, branches: list[TestBranch], views: int, config: ReportConfig,
+                    folder: Path, threads: int = 1, workers: int = 1) -> tuple[Readings, bool]:
+    """The reading from folder/NAME.npz when its key matches, else measured and written there; (readings, reused)."""
+    key = reading_key(model, branches, views, config)
+    path = folder / f"{name}.npz"
+    if path.is_file():
+        with np.load(path) as stored:
+            if str(stored["key"]) == key:
+                return Readings(name, stored["diameter_mm"], stored["crotch_angle_deg"], stored["cd_l1_x1000"]), True
+    readings = measure_readings(name, model, branches, views, config, threads, workers)
+    buffer = io.BytesIO()
+    np.savez(buffer, key=np.array(key), diameter_mm=readings.diameter_mm, crotch_angle_deg=readings.crotch_angle_deg,
+             cd_l1_x1000=readings.cd_l1_x1000)
+    folder.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, buffer.getvalue())
+    return readings, False
+
+
+def paired_mask(readings: list[Readings], truth: np.ndarray, trait: str) -> np.ndarray:
+    """(B, V) True where the truth (B,) and every reading measure trait."""
+    mask = np.isfinite(truth)[:, None] & np.ones_like(readings[0].diameter_mm, dtype=bool)
+    for r in readings:
+        mask &= np.isfinite(getattr(r, trait))
+    return mask
+
+
+def _errors(r: Readings, truth: np.ndarray, trait: str, mask: np.ndarray) -> np.ndarray:
+    return (getattr(r, trait) - truth[:, None])[mask]
+
+
+def _summary(errors: np.ndarray) -> dict:
+    if errors.size == 0:
+        return {"mae": float("nan"), "bias": float("nan"), "cases": 0}
+    return {"mae": float(np.mean(np.abs(errors))), "bias": float(np.mean(errors)), "cases": int(errors.size)}
+
+
+def compare(readings: list[Readings], branches: list[TestBranch],
+            settings: ComparisonSettings = ComparisonSettings()) -> dict:
+    """Paired errors of every reading (the scan first) and intervals of each model against the scan and the first model.
+
+    Returns {"paired": {trait: cases}, "rows": [...], "differences": [...]}: per row the MAE and bias of both
+    traits, the diameter's by size class of the true diameter, and the mean CD-l1 x 1000 over all views; per
+    difference the tree-bootstrap PairedDifference of absolute errors (negative: the first-named reads better).
+    """
+    truth = {t: np.array([np.nan if getattr(b.truth, t) is None else getattr(b.truth, t) for b in branches])
+             for t in TRAIT_UNITS}
+    trees = np.array([b.tree_id for b in branches])
+    masks = {t: paired_mask(readings, truth[t], t) for t in TRAIT_UNITS}
+    size_class = diameter_class(truth["diameter_mm"], settings.size_edges_mm)[:, None] + np.zeros_like(
+        masks["diameter_mm"], dtype=int)
+    labels = class_labels(settings.size_edges_mm)
+    rows = []
+    for r in readings:
+        row = {"name": r.name, "cd_l1_x1000": float(np.nanmean(r.cd_l1_x1000))}
+        for t in TRAIT_UNITS:
+            row[t] = _summary(_errors(r, truth[t], t, masks[t]))
+        row["diameter_by_size"] = {label: _summary(_errors(r, truth["diameter_mm"], "diameter_mm",
+                                                           masks["diameter_mm"] & (size_class == k)))
+                                   for k, label in enumerate(labels)}
+        rows.append(row)
+    pairs = [(r, readings[0]) for r in readings[1:]] + [(r, readings[1]) for r in readings[2:]]
+    differences = []
+    for a, b in pairs:
+        entry = {"a": a.name, "b": b.name}
+        for t in TRAIT_UNITS:
+            mask = masks[t]
+            entry[t] = (asdict(tree_bootstrap_difference(
+                np.abs(_errors(a, truth[t], t, mask)), np.abs(_errors(b, truth[t], t, mask)),
+                np.broadcast_to(trees[:, None], mask.shape)[mask], settings.resamples, settings.seed))
+                if mask.any() else None)
+        differences.append(entry)
+    return {"paired": {t: int(m.sum()) for t, m in masks.items()}, "rows": rows, "differences": differences}
+
+
+def _cell(summary: dict, scale: float | None = None) -> str:
+    if not summary["cases"]:
+        return "-"
+    ratio = f" ({summary['mae'] / scale:.2f}x)" if scale else ""
+    return f"{summary['mae']:.2f}{ratio}, {summary['bias']:+.2f}"
+
+
+def _interval(difference: dict | None) -> str:
+    if difference is None:
+        return "-"
+    d = PairedDifference(**difference)
+    return f"{d.mean:+.2f} [{d.low:+.2f}, {d.high:+.2f}]"
+
+
+def comparison_markdown(result: dict, title: str) -> str:
+    """The comparison as Markdown: the paired error table, then the tree-bootstrap intervals."""
+    rows = result["rows"]
+    scan = {t: rows[0][t]["mae"] for t in TRAIT_UNITS}
+    labels = list(rows[0]["diameter_by_size"])
+    lines = [f"# {title}", "",
+             f"Paired on {result['paired']['diameter_mm']} views for diameter, {result['paired']['crotch_angle_deg']} "
+             "for crotch angle. Cells: MAE (x the scan's), mean signed error; by size: MAE, bias (cases).", "",
+             "| reading | diameter (mm) | " + " | ".join(f"diameter, true {c}" for c in labels)
+             + " | crotch angle (deg) | CD-l1 x 1000 |",
+             "|---" * (len(labels) + 4) + "|"]
+    for row in rows:
+        by_size = [f"{_cell(s)} ({s['cases']})" if s["cases"] else "-" for s in row["diameter_by_size"].values()]
+        lines.append(f"| {row['name']} | {_cell(row['diameter_mm'], scan['diameter_mm'])} | " + " | ".join(by_size)
+                     + f" | {_cell(row['crotch_angle_deg'], scan['crotch_angle_deg'])} | {row['cd_l1_x1000']:.2f} |")
+    lines += ["", "Difference of absolute errors, a - b (negative: a reads closer to the truth), with its 95 % "
+              "interval from resampling whole trees:", "",
+              "| a - b | diameter (mm) | crotch angle (deg) |", "|---|---|---|"]
+    for d in result["differences"]:
+        lines.append(f"| {d['a']} - {d['b']} | {_interval(d['diameter_mm'])} | {_interval(d['crotch_angle_deg'])} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m training.compare_traits", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", type=Path, required=True, help="a dataset folder (DESIGN 4.2)")
+    parser.add_argument("--models", type=Path, nargs="+", required=True, help="exported ONNX models")
+    parser.add_argument("--split", default="test", help=f"train, val, test or {ALL_SPLITS} (default test)")
+    parser.add_argument("--trees", nargs="+", default=(), metavar="PATTERN",
+                        help="read only trees whose id matches one of these shell patterns, e.g. 'fb_00[2-3]*'")
+    parser.add_argument("--every", type=int, default=1, help="read every Nth branch (default 1: all)")
+    parser.add_argument("--views", type=int, help="read the first V views of each branch (default: all)")
+    parser.add_argument("--budget", default="full", help="report budget whose [traits] and [completion] sections "
+                        "say how branches are measured (default full)")
+    parser.add_argument("--out", type=Path, default=Path("reports") / "comparison", help="folder for the results")
+    parser.add_argument("--threads", type=int, default=1, help="onnxruntime threads (default 1)")
+    parser.add_argument("--workers", type=int, default=1, help="processes measuring traits (default 1)")
+    args = parser.parse_args(argv)
+    try:
+        config = load_report_config(args.budget)
+        if not (args.data / "manifest.json").is_file():
+            raise ReportConfigError(f"{args.data}: not a finished dataset (no manifest.json)")
+        labels = [model_label(m) for m in args.models]
+        for model, label in zip(args.models, labels):
+            if not model.is_file():
+                raise ReportConfigError(f"{model}: no such model file")
+            if label == SCAN or labels.count(label) > 1:
+                raise ReportConfigError(f"{model}: its name {label!r} is taken; give each model its own folder or stem")
+        if args.every < 1:
+            raise ReportConfigError(f"--every must be at least 1, got {args.every}")
+        branches = test_branches(args.data, config.traits, args.split, tuple(args.trees))[::args.every]
+        available = len(branches[0].partial_paths)
+        views = available if args.views is None else args.views
+        if not 1 <= views <= available:
+            raise ReportConfigError(f"{args.data}: --views must be 1 to {available}, got {views}")
+        for model in args.models:  # an unreadable model is refused before anything is measured
+            BranchCompleter(model, threads=1)
+    except (ReportConfigError, RuntimeError, ModelCompatibilityError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    folder = args.out / "readings"
+    readings = []
+    for label, model in [(SCAN, None), *zip(labels, args.models)]:
+        reading, reused = cached_readings(label, model, branches, views, config, folder, args.threads, args.workers)
+        if reused:
+            print(f"{label}: reusing {folder / (label + '.npz')}")
+        readings.append(reading)
+    result = compare(readings, branches)
+    trees = sorted({b.tree_id for b in branches})
+    title = (f"{args.data} {args.split}: {len(branches)} branches of {len(trees)} trees x {views} view(s)")
+    result.update(title=title, command="python -m training.compare_traits " + " ".join(
+        argv if argv is not None else sys.argv[1:]), models={l: str(m) for l, m in zip(labels, args.models)},
+        trees=trees, settings=asdict(ComparisonSettings()))
+    markdown = comparison_markdown(result, title)
+    atomic_write_bytes(args.out / "comparison.md", markdown.encode())
+    atomic_write_bytes(args.out / "comparison.json", json.dumps(result, indent=1).encode())
+    print(markdown)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
