@@ -227,8 +227,8 @@ def test_branches(dataset: Path, options: TraitOptions, split: str = "test",
                 [layout.partial_path(tree_split, sample_id, v) for v in range(manifest["views"])],
                 layout.complete_path(tree_split, sample_id), trunk_local, trunk.radii_m, truth))
     if not branches:
-        which = f" of trees {', '.join(tree_patterns)}" if tree_patterns else ""
-        raise RuntimeError(f"{dataset}: the {split} split holds no branches{which} (too few trees for a {split} tree?)")
+        why = (f" of trees {', '.join(tree_patterns)}" if tree_patterns else f" (too few trees for a {split} tree?)")
+        raise RuntimeError(f"{dataset}: the {split} split holds no branches{why}")
     return branches
 
 
