@@ -18,6 +18,7 @@ import hashlib
 import io
 import json
 import sys
+import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -92,10 +93,12 @@ def cached_readings(name: str, model: Path | None, branches: list[TestBranch], v
     """The reading from folder/NAME.npz when its key matches, else measured and written there; (readings, reused)."""
     key = reading_key(model, branches, views, config)
     path = folder / f"{name}.npz"
-    if path.is_file():
+    try:
         with np.load(path) as stored:
             if str(stored["key"]) == key:
                 return Readings(name, stored["diameter_mm"], stored["crotch_angle_deg"], stored["cd_l1_x1000"]), True
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile):  # absent or unreadable: measured again
+        pass
     readings = measure_readings(name, model, branches, views, config, threads, workers)
     buffer = io.BytesIO()
     np.savez(buffer, key=np.array(key), diameter_mm=readings.diameter_mm, crotch_angle_deg=readings.crotch_angle_deg,

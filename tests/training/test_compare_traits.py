@@ -109,6 +109,10 @@ def test_the_comparison_reads_as_the_report_does_and_reuses_its_readings(report,
     assert json.loads((out / "comparison.json").read_text())["rows"] == result["rows"]
     assert main([*args[:-2], "--every", "2", "--out", str(out)]) == 0  # other branches: measured again
     assert "reusing" not in capsys.readouterr().out
+    (out / "readings" / "scan.npz").write_bytes(b"torn")  # an unreadable reading is measured again
+    assert main([*args[:-2], "--every", "2", "--out", str(out)]) == 0
+    assert capsys.readouterr().out.count("reusing") == 2
+    assert np.load(out / "readings" / "scan.npz")["diameter_mm"].shape[1] == 1
 
 
 def test_bad_arguments_are_refused_with_the_file_and_the_problem(report, tmp_path, capsys):
