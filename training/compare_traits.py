@@ -61,12 +61,16 @@ def model_label(path: Path) -> str:
 
 
 def reading_key(model: Path | None, branches: list[TestBranch], views: int, config: ReportConfig) -> str:
-    """A hash of everything a reading's numbers depend on: the model's bytes, the branches, views and options."""
+    """A hash of everything a reading's numbers depend on: the model's bytes, the branches' files and truth, options."""
     digest = hashlib.sha256()
     if model is not None:
         digest.update(model.read_bytes())
-    digest.update(json.dumps([[b.sample_id for b in branches], views, asdict(config.traits),
-                              asdict(config.completion) if model is not None else None], default=str).encode())
+    for branch in branches:  # the files, not only the ids: another dataset reuses the same sample ids
+        for path in [*branch.partial_paths[:views], branch.complete_path]:
+            digest.update(path.read_bytes())
+    digest.update(json.dumps([[(b.sample_id, b.truth.diameter_mm, b.truth.crotch_angle_deg) for b in branches],
+                              views, asdict(config.traits), asdict(config.completion) if model is not None else None],
+                             default=str).encode())
     return digest.hexdigest()
 
 

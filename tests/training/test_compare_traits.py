@@ -58,6 +58,27 @@ def test_models_are_compared_with_the_scan_and_with_the_first_model():
     assert pairs == [("a", "scan", 1.0), ("b", "scan", 2.0), ("b", "a", 1.0)]
 
 
+def test_a_readings_key_changes_with_the_files_it_reads(tmp_path):
+    from training.compare_traits import reading_key
+
+    paths = {name: tmp_path / f"{name}.bin" for name in ("view0", "view1", "complete", "model")}
+    for name, path in paths.items():
+        path.write_bytes(name.encode())
+    branch = _branch("t1", 0, 10.0, 50.0)
+    branch.partial_paths, branch.complete_path = [paths["view0"], paths["view1"]], paths["complete"]
+    config = load_report_config("tiny")
+    key = reading_key(paths["model"], [branch], 1, config)
+    assert reading_key(paths["model"], [branch], 1, config) == key
+    paths["view1"].write_bytes(b"a view not read")
+    assert reading_key(paths["model"], [branch], 1, config) == key
+    for changed in ("view0", "complete", "model"):
+        paths[changed].write_bytes(b"another dataset's file")
+        assert reading_key(paths["model"], [branch], 1, config) != key
+        key = reading_key(paths["model"], [branch], 1, config)
+    assert reading_key(None, [branch], 1, config) != key  # the scan is not any model
+    assert reading_key(paths["model"], [branch], 2, config) != key
+
+
 def test_a_models_name_is_its_run_folder():
     assert model_label(Path("runs/small_interior/model.onnx")) == "small_interior"
     assert model_label(Path("exports/r24.onnx")) == "r24"
