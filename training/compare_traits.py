@@ -27,7 +27,7 @@ import numpy as np
 from onnx_export.runtime import BranchCompleter, ModelCompatibilityError
 from real2sim.atomic import atomic_write_bytes
 from real2sim.scan_realism import class_labels, diameter_class
-from real2sim.trait_metrics import PairedDifference, tree_bootstrap_difference
+from real2sim.trait_metrics import PairedDifference, error_summary, tree_bootstrap_difference
 from training.sim2real_report import (ALL_SPLITS, BASELINE, ReportConfig, ReportConfigError, Row, TestBranch,
                                       load_report_config, measure_row, test_branches)
 
@@ -124,18 +124,17 @@ def _errors(r: Readings, truth: np.ndarray, trait: str, mask: np.ndarray) -> np.
     return (getattr(r, trait) - truth[:, None])[mask]
 
 
-def _summary(errors: np.ndarray) -> dict:
-    if errors.size == 0:
-        return {"mae": float("nan"), "bias": float("nan"), "cases": 0}
-    return {"mae": float(np.mean(np.abs(errors))), "bias": float(np.mean(errors)), "cases": int(errors.size)}
+def _summary(r: Readings, truth: np.ndarray, trait: str, mask: np.ndarray) -> dict:
+    true = np.broadcast_to(truth[:, None], mask.shape)[mask]
+    return asdict(error_summary(getattr(r, trait)[mask].tolist(), true.tolist()))
 
 
 def compare(readings: list[Readings], branches: list[TestBranch],
             settings: ComparisonSettings = ComparisonSettings()) -> dict:
     """Paired errors of every reading (the scan first) and intervals of each model against the scan and the first model.
 
-    Returns {"paired": {trait: cases}, "rows": [...], "differences": [...]}: per row the MAE and bias of both
-    traits, the diameter's by size class of the true diameter, and the mean CD-l1 x 1000 over all views; per
+    Returns {"paired": {trait: cases}, "rows": [...], "differences": [...]}: per row the ErrorSummary fields
+    (MAE, MAPE, RMSE, bias) of both traits, the diameter's by size class of the true diameter, and the mean CD-l1 x 1000 over all views; per
     difference the tree-bootstrap PairedDifference of absolute errors (negative: the first-named reads better).
     """
     truth = {t: np.array([np.nan if getattr(b.truth, t) is None else getattr(b.truth, t) for b in branches])
@@ -149,9 +148,9 @@ def compare(readings: list[Readings], branches: list[TestBranch],
     for r in readings:
         row = {"name": r.name, "cd_l1_x1000": float(np.nanmean(r.cd_l1_x1000))}
         for t in TRAIT_UNITS:
-            row[t] = _summary(_errors(r, truth[t], t, masks[t]))
-        row["diameter_by_size"] = {label: _summary(_errors(r, truth["diameter_mm"], "diameter_mm",
-                                                           masks["diameter_mm"] & (size_class == k)))
+            row[t] = _summary(r, truth[t], t, masks[t])
+        row["diameter_by_size"] = {label: _summary(r, truth["diameter_mm"], "diameter_mm",
+                                                   masks["diameter_mm"] & (size_class == k))
                                    for k, label in enumerate(labels)}
         rows.append(row)
     pairs = [(r, readings[0]) for r in readings[1:]] + [(r, readings[1]) for r in readings[2:]]
