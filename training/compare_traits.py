@@ -32,6 +32,10 @@ from training.sim2real_report import (ALL_SPLITS, BASELINE, ReportConfig, Report
                                       load_report_config, measure_row, test_branches)
 
 SCAN = "scan"
+
+
+class ComparisonError(ValueError):
+    """Arguments that cannot be compared on; the message names the file or option and the problem."""
 TRAIT_UNITS = {"diameter_mm": "mm", "crotch_angle_deg": "deg"}
 
 
@@ -210,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--models", type=Path, nargs="+", required=True, help="exported ONNX models")
     parser.add_argument("--split", default="test", help=f"train, val, test or {ALL_SPLITS} (default test)")
     parser.add_argument("--trees", nargs="+", default=(), metavar="PATTERN",
-                        help="read only trees whose id matches one of these shell patterns, e.g. 'fb_00[2-3]*'")
+                        help="read only trees whose id matches one of these shell patterns, e.g. 'tree_01[6-9]'")
     parser.add_argument("--every", type=int, default=1, help="read every Nth branch (default 1: all)")
     parser.add_argument("--views", type=int, help="read the first V views of each branch (default: all)")
     parser.add_argument("--budget", default="full", help="report budget whose [traits] and [completion] sections "
@@ -222,23 +226,23 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = load_report_config(args.budget)
         if not (args.data / "manifest.json").is_file():
-            raise ReportConfigError(f"{args.data}: not a finished dataset (no manifest.json)")
+            raise ComparisonError(f"{args.data}: not a finished dataset (no manifest.json)")
         labels = [model_label(m) for m in args.models]
         for model, label in zip(args.models, labels):
             if not model.is_file():
-                raise ReportConfigError(f"{model}: no such model file")
+                raise ComparisonError(f"{model}: no such model file")
             if label == SCAN or labels.count(label) > 1:
-                raise ReportConfigError(f"{model}: its name {label!r} is taken; give each model its own folder or stem")
+                raise ComparisonError(f"{model}: its name {label!r} is taken; give each model its own folder or stem")
         if args.every < 1:
-            raise ReportConfigError(f"--every must be at least 1, got {args.every}")
+            raise ComparisonError(f"--every must be at least 1, got {args.every}")
         branches = test_branches(args.data, config.traits, args.split, tuple(args.trees))[::args.every]
         available = len(branches[0].partial_paths)
         views = available if args.views is None else args.views
         if not 1 <= views <= available:
-            raise ReportConfigError(f"{args.data}: --views must be 1 to {available}, got {views}")
+            raise ComparisonError(f"{args.data}: --views must be 1 to {available}, got {views}")
         for model in args.models:  # an unreadable model is refused before anything is measured
             BranchCompleter(model, threads=1)
-    except (ReportConfigError, RuntimeError, ModelCompatibilityError) as error:
+    except (ComparisonError, ReportConfigError, RuntimeError, ModelCompatibilityError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
     folder = args.out / "readings"
@@ -250,9 +254,9 @@ def main(argv: list[str] | None = None) -> int:
         readings.append(reading)
     result = compare(readings, branches)
     trees = sorted({b.tree_id for b in branches})
-    title = (f"{args.data} {args.split}: {len(branches)} branches of {len(trees)} trees x {views} view(s)")
+    title = f"{args.data} {args.split}: {len(branches)} branches of {len(trees)} trees x {views} view(s)"
     result.update(title=title, command="python -m training.compare_traits " + " ".join(
-        argv if argv is not None else sys.argv[1:]), models={l: str(m) for l, m in zip(labels, args.models)},
+        argv if argv is not None else sys.argv[1:]), models={label: str(m) for label, m in zip(labels, args.models)},
         trees=trees, settings=asdict(ComparisonSettings()))
     markdown = comparison_markdown(result, title)
     atomic_write_bytes(args.out / "comparison.md", markdown.encode())
