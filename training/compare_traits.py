@@ -1,4 +1,4 @@
-"""Compare ONNX models' trait readings with the scan's on any branches of a dataset, paired, with tree-bootstrap intervals.
+"""Models' trait readings against the scan's on any branches of a dataset, paired, with tree-bootstrap intervals.
 
     python -m training.compare_traits --data DIR --models RUN/model.onnx [MORE.onnx ...]
         [--split test|val|train|all] [--trees PATTERN ...] [--every N] [--views V] [--out DIR]
@@ -32,18 +32,19 @@ from training.sim2real_report import (ALL_SPLITS, BASELINE, ReportConfig, Report
                                       load_report_config, measure_row, test_branches)
 
 SCAN = "scan"
+COMPARED_TRAITS = ("diameter_mm", "crotch_angle_deg")
 
 
 class ComparisonError(ValueError):
     """Arguments that cannot be compared on; the message names the file or option and the problem."""
-TRAIT_UNITS = {"diameter_mm": "mm", "crotch_angle_deg": "deg"}
 
 
 @dataclass(frozen=True)
 class ComparisonSettings:
     """How errors are grouped and how their intervals are drawn."""
 
-    # Branch diameter classes (mm) of the table: thin shoots, the pruning rules' range, thick limbs.
+    # Branch diameter classes (mm) of the table: thin shoots, those around the pruning rules' 20 mm candidate
+    # threshold, thick limbs.
     size_edges_mm: tuple[float, ...] = (15.0, 25.0)
     resamples: int = 2000
     seed: int = 0
@@ -82,7 +83,7 @@ def _as_array(measurements, branches: list[TestBranch], views: int, attribute: s
     index = {b.sample_id: i for i, b in enumerate(branches)}
     values = np.full((len(branches), views), np.nan)
     for m in measurements:
-        value = getattr(m.traits, attribute) if attribute in TRAIT_UNITS else getattr(m, attribute)
+        value = getattr(m.traits, attribute) if attribute in COMPARED_TRAITS else getattr(m, attribute)
         values[index[m.branch.sample_id], m.view] = np.nan if value is None else value
     return values
 
@@ -93,7 +94,7 @@ def measure_readings(name: str, model: Path | None, branches: list[TestBranch], 
     row = BASELINE if model is None else Row(name, "model")
     measurements = measure_row(row, branches, views, model, config.traits, threads, workers, config.completion)
     return Readings(name, *(_as_array(measurements, branches, views, a)
-                            for a in ("diameter_mm", "crotch_angle_deg", "cd_l1_x1000")))
+                            for a in (*COMPARED_TRAITS, "cd_l1_x1000")))
 
 
 def cached_readings(name: str, model: Path | None, branches: list[TestBranch], views: int, config: ReportConfig,
@@ -138,20 +139,20 @@ def compare(readings: list[Readings], branches: list[TestBranch],
     """Paired errors of every reading (the scan first) and intervals of each model against the scan and the first model.
 
     Returns {"paired": {trait: cases}, "rows": [...], "differences": [...]}: per row the ErrorSummary fields
-    (MAE, MAPE, RMSE, bias) of both traits, the diameter's by size class of the true diameter, and the mean CD-l1 x 1000 over all views; per
-    difference the tree-bootstrap PairedDifference of absolute errors (negative: the first-named reads better).
+    (MAE, MAPE, RMSE, bias) of both traits, the diameter's by class of the true diameter, and the mean
+    CD-l1 x 1000 over all views; per difference the tree-bootstrap PairedDifference of absolute errors
+    (negative: the first-named reads better).
     """
     truth = {t: np.array([np.nan if getattr(b.truth, t) is None else getattr(b.truth, t) for b in branches])
-             for t in TRAIT_UNITS}
+             for t in COMPARED_TRAITS}
     trees = np.array([b.tree_id for b in branches])
-    masks = {t: paired_mask(readings, truth[t], t) for t in TRAIT_UNITS}
-    size_class = diameter_class(truth["diameter_mm"], settings.size_edges_mm)[:, None] + np.zeros_like(
-        masks["diameter_mm"], dtype=int)
+    masks = {t: paired_mask(readings, truth[t], t) for t in COMPARED_TRAITS}
+    size_class = diameter_class(truth["diameter_mm"], settings.size_edges_mm)[:, None]  # (B, 1), against (B, V)
     labels = class_labels(settings.size_edges_mm)
     rows = []
     for r in readings:
         row = {"name": r.name, "cd_l1_x1000": float(np.nanmean(r.cd_l1_x1000))}
-        for t in TRAIT_UNITS:
+        for t in COMPARED_TRAITS:
             row[t] = _summary(r, truth[t], t, masks[t])
         row["diameter_by_size"] = {label: _summary(r, truth["diameter_mm"], "diameter_mm",
                                                    masks["diameter_mm"] & (size_class == k))
@@ -161,7 +162,7 @@ def compare(readings: list[Readings], branches: list[TestBranch],
     differences = []
     for a, b in pairs:
         entry = {"a": a.name, "b": b.name}
-        for t in TRAIT_UNITS:
+        for t in COMPARED_TRAITS:
             mask = masks[t]
             entry[t] = (asdict(tree_bootstrap_difference(
                 np.abs(_errors(a, truth[t], t, mask)), np.abs(_errors(b, truth[t], t, mask)),
@@ -188,7 +189,7 @@ def _interval(difference: dict | None) -> str:
 def comparison_markdown(result: dict, title: str) -> str:
     """The comparison as Markdown: the paired error table, then the tree-bootstrap intervals."""
     rows = result["rows"]
-    scan = {t: rows[0][t]["mae"] for t in TRAIT_UNITS}
+    scan = {t: rows[0][t]["mae"] for t in COMPARED_TRAITS}
     labels = list(rows[0]["diameter_by_size"])
     lines = [f"# {title}", "",
              f"Paired on {result['paired']['diameter_mm']} views for diameter, {result['paired']['crotch_angle_deg']} "
