@@ -78,6 +78,11 @@ class ModelConfig:
     # a fixed disk of dense_per_query points, so a query's points form a 2D patch (docs/training.md, run 15).
     dense_folding: bool = False
     skeleton_points: int = 100
+    # False: the published heads, the dense points independent of the skeleton. True: every generated dense
+    # point that lies inside the model's own skeleton tube moves out onto its surface
+    # (ops.push_out_of_tube), so the completion cannot fill a branch, and the chamfer on the dense points
+    # trains the skeleton's radii (docs/training.md, run 26). Needs skeleton.
+    dense_outside_skeleton: bool = False
     skeleton_hidden: tuple[int, int] = (512, 256)
     skeleton: bool = True
     denoise_queries: int = 64
@@ -107,6 +112,8 @@ class ModelConfig:
         if self.coarse_from_proxies and self.coarse_points % self.grouper_points[1]:
             problems.append(f"coarse_points {self.coarse_points} is not a multiple of the proxy count "
                             f"grouper_points[1] {self.grouper_points[1]} (coarse_from_proxies)")
+        if self.dense_outside_skeleton and not self.skeleton:
+            problems.append("dense_outside_skeleton needs the skeleton branch (skeleton = true)")
         if not 0 < self.queries <= self.coarse_points + self.fps_queries:
             problems.append(f"queries {self.queries} must be in 1..coarse_points + fps_queries")
         if self.generated_points <= 0 or self.generated_points % self.queries:
@@ -651,17 +658,21 @@ class BranchCompletionModel(nn.Module):
             queries = torch.cat([queries, self.query_generator(global_feature, denoising[0])], dim=1)
         q = self.decoder(queries, query_xyz, memory, proxy_xyz, denoise)
         points = self.dense_head(q, query_xyz, normal=c.queries)
+        out = {"coarse": coarse}
+        if c.skeleton:
+            out.update(self._skeleton(global_feature, coarse, scores, memory, proxy_xyz))
+        if c.dense_outside_skeleton:
+            flat = ops.push_out_of_tube(points.flatten(1, 2), out["skeleton"], out["skeleton_radii"])
+            points = flat.reshape(points.shape)
 
         dense = points[:, : c.queries].reshape(partial.shape[0], -1, 3)
         if c.dense_keeps_input:
             dense = torch.cat([dense, partial], dim=1)
-        out = {"coarse": coarse, "dense": dense}
+        out["dense"] = dense
         if denoising is not None:
             out["denoise_centres"] = denoising[0]
             out["denoise_pred"] = points[:, c.queries:].reshape(partial.shape[0], -1, 3)
             out["denoise_target"] = denoising[1]
-        if c.skeleton:
-            out.update(self._skeleton(global_feature, coarse, scores, memory, proxy_xyz))
         return out
 
     def _skeleton(self, global_feature, coarse, scores, memory, memory_xyz) -> dict[str, torch.Tensor]:

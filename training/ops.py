@@ -49,6 +49,7 @@ __all__ = [
     "knn",
     "knn_index",
     "nearest_neighbour",
+    "push_out_of_tube",
     "square_distances",
     "surface_offsets",
 ]
@@ -403,18 +404,30 @@ def fscore(pred: Tensor, gt: Tensor, threshold: float, chunk: int | None = DEFAU
         )
 
 
-def axis_offsets(points: Tensor, centres: Tensor, radii: Tensor, reach: float) -> tuple[Tensor, Tensor, Tensor]:
-    """(B, N, 3) points, (B, S, 3) centres, (B, S) radii -> (B, N, 3) perpendicular vector from the local axis,
-    (B, N) index of the nearest centre, (B, N) near; the axis and near as in :func:`surface_offsets`."""
+def _check_tube(points: Tensor, centres: Tensor, radii: Tensor) -> None:
     _check_pair(points, centres, ("points", "centres"))
     if centres.shape[-1] != 3 or centres.shape[1] < 2:
         raise ValueError(f"centres must be (B, S >= 2, 3), got {tuple(centres.shape)}")
     if radii.shape != centres.shape[:2]:
         raise ValueError(f"radii must be {tuple(centres.shape[:2])}, got {tuple(radii.shape)}")
+
+
+def _local_axes(centres: Tensor) -> tuple[Tensor, Tensor]:
+    """(B, S, 3) centres -> (B, S, 3) unit axis toward each centre's nearest other centre, (B, S) that spacing."""
+    order = torch.arange(centres.shape[1], device=centres.device)
+    itself = order.unsqueeze(1) == order  # not torch.diag or a boolean eye: ONNX / onnxruntime lack them
+    neighbour = square_distances(centres, centres).detach().masked_fill(itself, float("inf")).argmin(dim=2)
+    towards = torch.gather(centres, 1, neighbour.unsqueeze(-1).expand_as(centres)) - centres
+    spacing = _safe_sqrt((towards ** 2).sum(-1))
+    return towards / spacing.clamp_min(1e-12).unsqueeze(-1), spacing
+
+
+def axis_offsets(points: Tensor, centres: Tensor, radii: Tensor, reach: float) -> tuple[Tensor, Tensor, Tensor]:
+    """(B, N, 3) points, (B, S, 3) centres, (B, S) radii -> (B, N, 3) perpendicular vector from the local axis,
+    (B, N) index of the nearest centre, (B, N) near; the axis and near as in :func:`surface_offsets`."""
+    _check_tube(points, centres, radii)
     s, r = centres.detach(), radii.detach()
-    gaps = torch.cdist(s, s) + torch.diag(torch.full((s.shape[1],), float("inf"), dtype=s.dtype, device=s.device))
-    spacing, neighbour = gaps.min(dim=2)  # (B, S)
-    axis = (torch.gather(s, 1, neighbour.unsqueeze(-1).expand_as(s)) - s) / spacing.clamp_min(1e-12).unsqueeze(-1)
+    axis, spacing = _local_axes(s)
     index = _nearest_index(points.detach(), s, DEFAULT_CHUNK)
     pick = lambda t: torch.gather(t, 1, index.unsqueeze(-1).expand(-1, -1, t.shape[-1]))  # noqa: E731
     rel = points - pick(s)
@@ -436,3 +449,27 @@ def surface_offsets(points: Tensor, centres: Tensor, radii: Tensor, reach: float
     """
     perp_vector, index, near = axis_offsets(points, centres, radii, reach)
     return _safe_sqrt((perp_vector ** 2).sum(-1)) - radii.detach().gather(1, index), near
+
+
+def push_out_of_tube(points: Tensor, centres: Tensor, radii: Tensor) -> Tensor:
+    """(B, N, 3) points, (B, S, 3) skeleton centres, (B, S) radii -> (B, N, 3), no point left inside the tube.
+
+    A point lying inside its local tube (as in :func:`axis_offsets`: within the radius of the
+    axis through its nearest centre and within one centre spacing along it) moves straight out
+    from that axis onto the surface; every other point is returned as it was. Differentiable in
+    all three inputs, so a chamfer on the result trains the radii; the search is brute force
+    (argmin), so it traces into an ONNX graph.
+    """
+    _check_tube(points, centres, radii)
+    axis, spacing = _local_axes(centres)
+    with torch.no_grad():
+        index = square_distances(points, centres).argmin(dim=2)  # (B, N)
+    pick = lambda t: torch.gather(t, 1, index.unsqueeze(-1).expand(-1, -1, t.shape[-1]))  # noqa: E731
+    rel = points - pick(centres)
+    along = (rel * pick(axis)).sum(-1)
+    perp_vector = rel - along.unsqueeze(-1) * pick(axis)
+    perp = _safe_sqrt((perp_vector ** 2).sum(-1))
+    radius = radii.gather(1, index)
+    inside = (perp < radius) & (along.abs() <= spacing.gather(1, index))
+    outward = (radius - perp) / perp.clamp_min(1e-6)  # a point on the axis stays put, its gradient finite
+    return points + torch.where(inside, outward, torch.zeros_like(outward)).unsqueeze(-1) * perp_vector

@@ -100,7 +100,7 @@ def test_parity_small(tmp_path):
     assert matched < PARITY, (plain, matched)
 
 
-@pytest.mark.parametrize("option", ["coarse_from_proxies", "dense_folding"])
+@pytest.mark.parametrize("option", ["coarse_from_proxies", "dense_folding", "dense_outside_skeleton"])
 def test_parity_with_a_model_option(tmp_path, option):
     from training.config import load_config, resolve_config_path
 

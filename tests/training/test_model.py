@@ -207,9 +207,58 @@ def test_folding_head_places_each_query_patch_by_its_disk():
     assert torch.allclose(collapsed, collapsed[:, :, :1].expand_as(collapsed), atol=1e-6)
 
 
+def _on_the_cloud_axis(model: BranchCompletionModel) -> BranchCompletionModel:
+    """model whose skeleton is the axis of _cloud's cylinder (radius 0.1), still in the skeleton head's graph.
+
+    An untrained skeleton head puts all its points within 1e-4 of one place, a tube too short to hold
+    any dense point; a trained one follows the branch.
+    """
+    skeleton_branch = model._skeleton
+
+    def on_axis(*args):
+        out = skeleton_branch(*args)
+        k = out["skeleton"].shape[1]
+        axis = torch.stack([torch.zeros(k), torch.zeros(k), torch.linspace(-0.8, 0.8, k)], -1)
+        out["skeleton"] = out["skeleton"] * 0 + axis
+        out["skeleton_radii"] = out["skeleton_radii"] * (0.1 / out["skeleton_radii"].detach())
+        return out
+
+    model._skeleton = on_axis
+    return model
+
+
+def test_dense_outside_skeleton_leaves_no_generated_point_inside_its_own_tube():
+    from training import ops
+
+    config = ModelConfig.tiny(dense_outside_skeleton=True)
+    partial = _cloud(2, config.input_points)
+    out = _on_the_cloud_axis(_model(config)).eval()(partial)
+    assert {k: tuple(v.shape) for k, v in out.items()} == _expected_shapes(config, 2)
+    plain = _on_the_cloud_axis(_model(ModelConfig.tiny())).eval()(partial)
+    for name in ("coarse", "skeleton", "skeleton_radii"):  # the same weights: only the dense points move
+        torch.testing.assert_close(out[name], plain[name])
+    depth, near = ops.surface_offsets(out["dense"], out["skeleton"], out["skeleton_radii"], reach=1.0)
+    assert near.sum() > 50 and depth[near].min() > -1e-6  # the pushed points lie on the surface
+    plain_depth, plain_near = ops.surface_offsets(plain["dense"], plain["skeleton"], plain["skeleton_radii"], reach=1.0)
+    inside = plain_near & (plain_depth < -1e-6)
+    assert inside.sum() > 50  # the untrained published head does fill the tube
+    torch.testing.assert_close(out["dense"][~inside], plain["dense"][~inside])
+    torch.testing.assert_close(out["dense"][inside][:, :2].norm(dim=1), torch.full((int(inside.sum()),), 0.1))
+
+
+def test_dense_outside_skeleton_trains_the_skeleton_from_the_dense_points():
+    for flag in (False, True):
+        model = _on_the_cloud_axis(_model(ModelConfig.tiny(dense_outside_skeleton=flag))).train()
+        model(_cloud(2, model.config.input_points))["dense"].square().sum().backward()
+        grads = [p.grad for p in model.skeleton_head.parameters()]
+        assert all(g is not None and g.abs().sum() > 0 for g in grads) == flag
+
+
 def test_config_validation_and_round_trip():
     with pytest.raises(ValueError, match="multiple of queries"):
         ModelConfig.tiny(dense_points=500)
+    with pytest.raises(ValueError, match="dense_outside_skeleton needs the skeleton"):
+        ModelConfig.tiny(dense_outside_skeleton=True, skeleton=False)
     paper = ModelConfig.paper()
     assert paper.dense_per_query == 32
     as_json_like = {k: list(v) if isinstance(v, tuple) else v for k, v in paper.to_dict().items()}

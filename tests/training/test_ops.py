@@ -527,3 +527,51 @@ def test_surface_offsets_of_a_cylinder_and_a_ring_outside_it():
     assert near.all() and torch.allclose(offsets, torch.full_like(offsets, 0.004), atol=1e-6)
     _, near = ops.surface_offsets(on * torch.tensor([1.6, 1.6, 1.0]) + torch.tensor([0, 0, 0.5]), centres, radii, 1.5)
     assert not near.any()  # off the axis (1.6 radii) and past its end
+
+
+def np_push_out_of_tube(points, centres, radii):
+    """One point at a time: a point inside its local tube (reach 1) moves out from the axis onto the surface."""
+    vectors, offsets, index, inside = np_axis_geometry(points, centres, radii, 1.0)
+    inside &= offsets < 0
+    pushed = points.copy()
+    for b, n in zip(*np.nonzero(inside)):
+        perp = np.linalg.norm(vectors[b, n])
+        pushed[b, n] += (radii[b, index[b, n]] - perp) / perp * vectors[b, n]
+    return pushed, inside
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_push_out_of_tube_matches_numpy(dtype):
+    rng = np.random.default_rng(9)
+    t = np.linspace(0, 1, 30)
+    chain = np.stack([0.2 * np.sin(2 * t), 0.1 * t, t], axis=-1)[None] + 0.003 * rng.normal(size=(2, 30, 3))
+    chain = np.stack([c[rng.permutation(30)] for c in chain])  # any order
+    radii = 0.02 + 0.01 * rng.random((2, 30))
+    points = chain[:, rng.integers(0, 30, 300)] + 0.02 * rng.normal(size=(2, 300, 3))
+    f = lambda a: torch.from_numpy(a).to(dtype)  # noqa: E731
+    pushed = ops.push_out_of_tube(f(points), f(chain), f(radii)).numpy()
+    want, inside = np_push_out_of_tube(points, chain, radii)
+    assert 0.2 < inside.mean() < 0.8
+    np.testing.assert_allclose(pushed, want, **tol(dtype))
+    assert (pushed[~inside] == f(points).numpy()[~inside]).all()  # moved by exactly 0
+
+
+def test_push_out_of_tube_puts_a_filled_cylinder_on_its_surface_and_trains_the_radii():
+    centres = torch.stack([torch.zeros(40), torch.zeros(40), torch.linspace(0, 0.39, 40)], -1)[None]
+    radii = torch.full((1, 40), 0.02, requires_grad=True)
+    rng = np.random.default_rng(10)
+    filled = torch.from_numpy(np.column_stack([rng.uniform(-0.019, 0.019, (500, 2)), rng.uniform(0.05, 0.35, 500)]))
+    across = filled[:, :2].norm(dim=1)
+    filled = filled[(across > 1e-3) & (across < 0.019)].float()[None]  # a blob filling the tube
+    outside = torch.tensor([[[0.03, 0.0, 0.2], [0.0, 0.01, 0.45], [0.0, 0.0, -0.05]]])  # off the axis, past both ends
+    pushed = ops.push_out_of_tube(torch.cat([filled, outside], 1), centres, radii)
+    torch.testing.assert_close(pushed[0, :-3, :2].norm(dim=1), torch.full((filled.shape[1],), 0.02))
+    torch.testing.assert_close(pushed[0, :-3, 2], filled[0, :, 2])  # radially, not along the axis
+    assert torch.equal(pushed[:, -3:], outside)
+    pushed[0, :-3, :2].norm(dim=1).sum().backward()
+    assert radii.grad.sum() == pytest.approx(filled.shape[1], rel=1e-5)  # each pushed point sits at its radius
+
+
+def test_push_out_of_tube_rejects_mismatched_radii():
+    with pytest.raises(ValueError, match="radii must be"):
+        ops.push_out_of_tube(torch.zeros(1, 5, 3), torch.rand(1, 4, 3), torch.ones(1, 3))
