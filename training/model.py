@@ -81,7 +81,8 @@ class ModelConfig:
     # False: the published heads, the dense points independent of the skeleton. True: every generated dense
     # point that lies inside the model's own skeleton tube moves out onto its surface
     # (ops.push_out_of_tube), so the completion cannot fill a branch, and the chamfer on the dense points
-    # trains the skeleton's radii (docs/training.md, run 26). Needs skeleton.
+    # trains the skeleton's radii. Measured (docs/training.md, runs 26-29): it removes the thick branches'
+    # thin bias, not the diameter error, which becomes the radii's. Needs skeleton.
     dense_outside_skeleton: bool = False
     skeleton_hidden: tuple[int, int] = (512, 256)
     skeleton: bool = True

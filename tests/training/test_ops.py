@@ -482,14 +482,20 @@ def np_surface_offsets(points, centres, radii, reach):
     return offsets, near
 
 
-@pytest.mark.parametrize("dtype", DTYPES)
-def test_surface_offsets_match_numpy(dtype):
-    rng = np.random.default_rng(7)
+def random_chain(seed, count, spread):
+    """Two samples of 30 skeleton centres (in any order) along a bent curve, radii 0.02-0.03, and count points
+    scattered spread around random centres: numpy (2, 30, 3), (2, 30), (2, count, 3)."""
+    rng = np.random.default_rng(seed)
     t = np.linspace(0, 1, 30)
     chain = np.stack([0.2 * np.sin(2 * t), 0.1 * t, t], axis=-1)[None] + 0.003 * rng.normal(size=(2, 30, 3))
-    chain = np.stack([c[rng.permutation(30)] for c in chain])  # any order
+    chain = np.stack([c[rng.permutation(30)] for c in chain])
     radii = 0.02 + 0.01 * rng.random((2, 30))
-    points = chain[:, rng.integers(0, 30, 200)] + 0.03 * rng.normal(size=(2, 200, 3))
+    return chain, radii, chain[:, rng.integers(0, 30, count)] + spread * rng.normal(size=(2, count, 3))
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_surface_offsets_match_numpy(dtype):
+    chain, radii, points = random_chain(7, 200, 0.03)
     f = lambda a: torch.from_numpy(a).to(dtype)  # noqa: E731
     offsets, near = ops.surface_offsets(f(points), f(chain), f(radii), reach=1.5)
     want_offsets, want_near = np_surface_offsets(points, chain, radii, 1.5)
@@ -500,12 +506,7 @@ def test_surface_offsets_match_numpy(dtype):
 
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_axis_offsets_match_numpy(dtype):
-    rng = np.random.default_rng(8)
-    t = np.linspace(0, 1, 30)
-    chain = np.stack([0.2 * np.sin(2 * t), 0.1 * t, t], axis=-1)[None] + 0.003 * rng.normal(size=(2, 30, 3))
-    chain = np.stack([c[rng.permutation(30)] for c in chain])
-    radii = 0.02 + 0.01 * rng.random((2, 30))
-    points = chain[:, rng.integers(0, 30, 200)] + 0.03 * rng.normal(size=(2, 200, 3))
+    chain, radii, points = random_chain(8, 200, 0.03)
     f = lambda a: torch.from_numpy(a).to(dtype)  # noqa: E731
     vectors, index, near = ops.axis_offsets(f(points), f(chain), f(radii), reach=1.5)
     want_vectors, _, want_index, want_near = np_axis_geometry(points, chain, radii, 1.5)
@@ -542,12 +543,7 @@ def np_push_out_of_tube(points, centres, radii):
 
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_push_out_of_tube_matches_numpy(dtype):
-    rng = np.random.default_rng(9)
-    t = np.linspace(0, 1, 30)
-    chain = np.stack([0.2 * np.sin(2 * t), 0.1 * t, t], axis=-1)[None] + 0.003 * rng.normal(size=(2, 30, 3))
-    chain = np.stack([c[rng.permutation(30)] for c in chain])  # any order
-    radii = 0.02 + 0.01 * rng.random((2, 30))
-    points = chain[:, rng.integers(0, 30, 300)] + 0.02 * rng.normal(size=(2, 300, 3))
+    chain, radii, points = random_chain(9, 300, 0.02)
     f = lambda a: torch.from_numpy(a).to(dtype)  # noqa: E731
     pushed = ops.push_out_of_tube(f(points), f(chain), f(radii)).numpy()
     want, inside = np_push_out_of_tube(points, chain, radii)
