@@ -422,6 +422,13 @@ def _local_axes(centres: Tensor) -> tuple[Tensor, Tensor]:
     return towards / spacing.clamp_min(1e-12).unsqueeze(-1), spacing
 
 
+def _from_local_axis(points: Tensor, centres: Tensor, axis: Tensor, index: Tensor) -> tuple[Tensor, Tensor]:
+    """(B, N, 3) points, (B, N) index of their centre -> (B, N, 3) vector from that centre's axis, (B, N) offset along it."""
+    rel = points - gather_points(centres, index)
+    along = (rel * gather_points(axis, index)).sum(-1)
+    return rel - along.unsqueeze(-1) * gather_points(axis, index), along
+
+
 def axis_offsets(points: Tensor, centres: Tensor, radii: Tensor, reach: float) -> tuple[Tensor, Tensor, Tensor]:
     """(B, N, 3) points, (B, S, 3) centres, (B, S) radii -> (B, N, 3) perpendicular vector from the local axis,
     (B, N) index of the nearest centre, (B, N) near; the axis and near as in :func:`surface_offsets`."""
@@ -429,10 +436,7 @@ def axis_offsets(points: Tensor, centres: Tensor, radii: Tensor, reach: float) -
     s, r = centres.detach(), radii.detach()
     axis, spacing = _local_axes(s)
     index = _nearest_index(points.detach(), s, DEFAULT_CHUNK)
-    pick = lambda t: torch.gather(t, 1, index.unsqueeze(-1).expand(-1, -1, t.shape[-1]))  # noqa: E731
-    rel = points - pick(s)
-    along = (rel * pick(axis)).sum(-1)
-    perp_vector = rel - along.unsqueeze(-1) * pick(axis)
+    perp_vector, along = _from_local_axis(points, s, axis, index)
     radius = r.gather(1, index)
     near = (_safe_sqrt((perp_vector ** 2).sum(-1)) <= reach * radius) & (along.abs() <= spacing.gather(1, index))
     return perp_vector, index, near
@@ -464,10 +468,7 @@ def push_out_of_tube(points: Tensor, centres: Tensor, radii: Tensor) -> Tensor:
     axis, spacing = _local_axes(centres)
     with torch.no_grad():
         index = square_distances(points, centres).argmin(dim=2)  # (B, N)
-    pick = lambda t: torch.gather(t, 1, index.unsqueeze(-1).expand(-1, -1, t.shape[-1]))  # noqa: E731
-    rel = points - pick(centres)
-    along = (rel * pick(axis)).sum(-1)
-    perp_vector = rel - along.unsqueeze(-1) * pick(axis)
+    perp_vector, along = _from_local_axis(points, centres, axis, index)
     perp = _safe_sqrt((perp_vector ** 2).sum(-1))
     radius = radii.gather(1, index)
     inside = (perp < radius) & (along.abs() <= spacing.gather(1, index))
