@@ -77,13 +77,13 @@ class ModelConfig:
     # surface). True: PoinTr's two folds, each offset a function of the query feature and its own place on
     # a fixed disk of dense_per_query points, so a query's points form a 2D patch (docs/training.md, run 15).
     dense_folding: bool = False
-    skeleton_points: int = 100
     # False: the published heads, the dense points independent of the skeleton. True: every generated dense
     # point that lies inside the model's own skeleton tube moves out onto its surface
     # (ops.push_out_of_tube), so the completion cannot fill a branch, and the chamfer on the dense points
     # trains the skeleton's radii. Measured (docs/training.md, runs 26-29): it removes the thick branches'
     # thin bias, not the diameter error, which becomes the radii's. Needs skeleton.
     dense_outside_skeleton: bool = False
+    skeleton_points: int = 100
     skeleton_hidden: tuple[int, int] = (512, 256)
     skeleton: bool = True
     denoise_queries: int = 64
