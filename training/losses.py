@@ -35,6 +35,7 @@ __all__ = [
     "fibonacci_sphere",
     "skeleton_sampling_loss",
     "skeleton_cd_loss",
+    "skeleton_radius_loss",
     "variance_loss",
     "surface_loss",
     "balance_loss",
@@ -236,23 +237,35 @@ def skeleton_cd_loss(pred: Tensor, gt: Tensor, pred_radii: Tensor | None = None,
 
     Euclidean (unsquared) distances with both directions summed, the form of the published
     supervision loss, but the batch mean (the published sum over the batch grew with the batch
-    size). With ``pred_radii`` and ``gt_radii`` (B, S) it adds, as the published code did, the
-    mean |r_pred - r_gt| of each point's nearest counterpart in both directions.
+    size). With ``pred_radii`` and ``gt_radii`` (B, S) it adds, as the published code did,
+    skeleton_radius_loss.
     """
     _check_points("pred", pred)
     _check_points("gt", gt)
     if (pred_radii is None) != (gt_radii is None):
         raise ValueError("give both pred_radii and gt_radii, or neither")
     with _full_precision(pred):
-        p, g = _f32(pred), _f32(gt)
-        loss = 2.0 * ops.chamfer_distance(p, g, norm="l1")
+        loss = 2.0 * ops.chamfer_distance(_f32(pred), _f32(gt), norm="l1").mean()
         if pred_radii is not None:
-            rp = _radii("pred_radii", pred_radii, *pred.shape[:2])
-            rg = _radii("gt_radii", gt_radii, *gt.shape[:2])
-            _, p_to_g = ops.nearest_neighbour(p.detach(), g.detach())
-            _, g_to_p = ops.nearest_neighbour(g.detach(), p.detach())
-            loss = loss + (rp - rg.gather(1, p_to_g)).abs().mean(1) + (rg - rp.gather(1, g_to_p)).abs().mean(1)
-        return loss.mean()
+            loss = loss + skeleton_radius_loss(pred, gt, pred_radii, gt_radii)
+        return loss
+
+
+def skeleton_radius_loss(pred: Tensor, gt: Tensor, pred_radii: Tensor, gt_radii: Tensor) -> Tensor:
+    """Per sample mean |r_pred - r_gt| of each skeleton point's nearest counterpart, both directions summed; batch mean.
+
+    ``pred`` (B, S, 3) and ``gt`` (B, T, 3) skeleton centres, ``pred_radii`` (B, S) and ``gt_radii``
+    (B, T). The pairing is by the centres and carries no gradient: this trains the radii only.
+    """
+    _check_points("pred", pred)
+    _check_points("gt", gt)
+    with _full_precision(pred):
+        p, g = _f32(pred).detach(), _f32(gt).detach()
+        rp = _radii("pred_radii", pred_radii, *pred.shape[:2])
+        rg = _radii("gt_radii", gt_radii, *gt.shape[:2])
+        _, p_to_g = ops.nearest_neighbour(p, g)
+        _, g_to_p = ops.nearest_neighbour(g, p)
+        return ((rp - rg.gather(1, p_to_g)).abs().mean(1) + (rg - rp.gather(1, g_to_p)).abs().mean(1)).mean()
 
 
 def variance_loss(points: Tensor, skeleton: Tensor, skeleton_radii: Tensor | None = None,

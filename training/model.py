@@ -85,6 +85,11 @@ class ModelConfig:
     dense_outside_skeleton: bool = False
     skeleton_points: int = 100
     skeleton_hidden: tuple[int, int] = (512, 256)
+    # False: the published radii, each the weighted mean distance of the coarse points from the skeleton,
+    # thick wherever the coarse points are loose (docs/training.md, session 23). True: a head per skeleton
+    # point scales that radius by exp(+-2) from its own feature, so the radius loss trains the head, not
+    # where the skeleton points sit (the base radius and the weights are detached for it).
+    skeleton_radius_head: bool = False
     skeleton: bool = True
     denoise_queries: int = 64
     denoise_noise_std: float = 0.01  # AdaPoinTr's jitter on unit-sphere coordinates
@@ -113,8 +118,9 @@ class ModelConfig:
         if self.coarse_from_proxies and self.coarse_points % self.grouper_points[1]:
             problems.append(f"coarse_points {self.coarse_points} is not a multiple of the proxy count "
                             f"grouper_points[1] {self.grouper_points[1]} (coarse_from_proxies)")
-        if self.dense_outside_skeleton and not self.skeleton:
-            problems.append("dense_outside_skeleton needs the skeleton branch (skeleton = true)")
+        for option in ("dense_outside_skeleton", "skeleton_radius_head"):
+            if getattr(self, option) and not self.skeleton:
+                problems.append(f"{option} needs the skeleton branch (skeleton = true)")
         if not 0 < self.queries <= self.coarse_points + self.fps_queries:
             problems.append(f"queries {self.queries} must be in 1..coarse_points + fps_queries")
         if self.generated_points <= 0 or self.generated_points % self.queries:
@@ -558,12 +564,23 @@ class SkeletonHead(nn.Module):
     """Point2Skeleton: K softmax weights over the Q coarse points give skeleton points and radii.
 
     skeleton_j = sum_i w_ij p_i (a convex combination, so inside the coarse hull);
-    radius_j = sum_i w_ij min_l |p_i - skeleton_l| (non-negative).
+    radius_j = sum_i w_ij min_l |p_i - skeleton_l| (non-negative), with config.skeleton_radius_head
+    times exp(c_j), c_j in (-2, 2) from the skeleton point's own feature sum_i w_ij q_i.
     """
+
+    # The correction's bound: e^2 either way covers the base radii measured (run 26's first epochs read
+    # 8-12 mm thick), and an unbounded exponent would let one bad step send a radius to infinity.
+    RADIUS_SCALE_LOG_BOUND = 2.0
 
     def __init__(self, config: ModelConfig):
         super().__init__()
         self.net = mlp([config.global_dim + config.encoder_dim + 3, *config.skeleton_hidden, config.skeleton_points])
+        self.radius_scale = None
+        if config.skeleton_radius_head:
+            self.radius_scale = mlp([config.global_dim + config.encoder_dim + 3, *config.skeleton_hidden, 1])
+            # Zero at the start, so the head begins as the published radius.
+            nn.init.zeros_(self.radius_scale[-1].weight)
+            nn.init.zeros_(self.radius_scale[-1].bias)
 
     def forward(self, global_feature, q, xyz):
         """(B, G), q (B, Q, D), xyz (B, Q, 3) -> skeleton (B, K, 3), radii (B, K), weights (B, Q, K)."""
@@ -572,7 +589,17 @@ class SkeletonHead(nn.Module):
         skeleton = weights.transpose(1, 2) @ xyz
         nearest = ops.square_distances(xyz, skeleton).amin(dim=-1).clamp_min(1e-12).sqrt()  # B Q
         radii = (weights.transpose(1, 2) @ nearest.unsqueeze(-1)).squeeze(-1)
+        if self.radius_scale is not None:
+            radii = radii.detach() * self._radius_factor(global_feature, q, skeleton, weights.detach())
         return skeleton, radii, weights
+
+    def _radius_factor(self, global_feature, q, skeleton, weights):
+        """exp(c) (B, K) of each skeleton point, from its pooled feature (B, K, D), the global one and its place."""
+        pooled = weights.transpose(1, 2) @ q
+        expanded = global_feature.unsqueeze(1).expand(-1, skeleton.shape[1], -1)
+        log_scale = self.radius_scale(torch.cat([expanded, pooled, skeleton.detach()], dim=-1)).squeeze(-1)
+        bound = self.RADIUS_SCALE_LOG_BOUND
+        return torch.exp(bound * torch.tanh(log_scale / bound))
 
 
 # ----------------------------------------------------------------------------- model

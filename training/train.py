@@ -29,7 +29,7 @@ from training.config import ConfigError, TrainingConfig, config_from_checkpoint,
 
 CHECKPOINT_FORMAT = 1
 LOG_TERMS = ("cd_coarse", "cd_dense", "denoise", "repulsion", "skeleton", "gan", "variance", "discriminator",
-             "surface", "balance", "interior")
+             "surface", "balance", "interior", "skeleton_radius")
 LOG_COLUMNS = ("epoch", "stage", "lr", "train_total", "train_cd_dense", "val_cd_l1_x1000", "seconds",
                *(f"train_{term}" for term in LOG_TERMS if term != "cd_dense"))
 
@@ -101,6 +101,9 @@ def generator_losses(outputs: dict, batch: dict, run: Run, epoch: int) -> dict[s
         else:
             radii = (outputs["skeleton_radii"], batch["skeleton_radii"]) if w.skeleton_radii else (None, None)
             terms["skeleton"] = w.skeleton * losses.skeleton_cd_loss(outputs["skeleton"], batch["skeleton"], *radii)
+            if w.skeleton_radius > 0:
+                terms["skeleton_radius"] = w.skeleton_radius * losses.skeleton_radius_loss(
+                    outputs["skeleton"], batch["skeleton"], outputs["skeleton_radii"], batch["skeleton_radii"])
     if run.discriminator is not None and epoch >= w.gan_from_epoch:
         # Not detached: the adversarial gradient must reach the completion network (a published defect).
         fake = random_subset(outputs["dense"], w.gan_points)

@@ -100,15 +100,39 @@ def test_parity_small(tmp_path):
     assert matched < PARITY, (plain, matched)
 
 
-@pytest.mark.parametrize("option", ["coarse_from_proxies", "dense_folding", "dense_outside_skeleton"])
-def test_parity_with_a_model_option(tmp_path, option):
+def _tiny_with(tmp_path: Path, option: str) -> Path:
+    """A tiny config file with one boolean model option switched on."""
     from training.config import load_config, resolve_config_path
 
     tiny = resolve_config_path("tiny").read_text()
     config = tmp_path / f"tiny_{option}.toml"
     config.write_text(tiny.replace("[model]\n", f"[model]\n{option} = true\n", 1))
     assert getattr(load_config(config).model, option)
-    checkpoint, path = export_random_model(tmp_path, str(config))
+    return config
+
+
+@pytest.mark.parametrize("option", ["coarse_from_proxies", "dense_folding", "dense_outside_skeleton"])
+def test_parity_with_a_model_option(tmp_path, option):
+    checkpoint, path = export_random_model(tmp_path, str(_tiny_with(tmp_path, option)))
+    plain, matched = parity(checkpoint, path, 2)
+    assert matched < PARITY, (plain, matched)
+
+
+def test_parity_with_a_skeleton_radius_head_that_has_learned(tmp_path):
+    checkpoint, path = export_random_model(tmp_path, str(_tiny_with(tmp_path, "skeleton_radius_head")))
+    state = torch.load(checkpoint, weights_only=True)
+    head = sorted(k for k in state["model"] if k.startswith("skeleton_head.radius_scale.") and k.endswith(".weight"))
+    last = state["model"][max(head, key=lambda k: int(k.split(".")[2]))]
+    assert not last.any()  # a fresh head is the published radius; give it a correction to export
+    last.normal_(0.0, 0.5, generator=torch.Generator().manual_seed(0))
+    torch.save(state, checkpoint)
+    export_checkpoint(checkpoint, path)
+    _, model, _ = load_model(checkpoint)
+    with torch.no_grad():
+        radii = model(torch.from_numpy(normalised_inputs(model.config.input_points, 2)))["skeleton_radii"]
+        model.skeleton_head.radius_scale = None
+        published = model(torch.from_numpy(normalised_inputs(model.config.input_points, 2)))["skeleton_radii"]
+    assert not torch.allclose(radii, published, rtol=0.05)  # the correction is in the exported radii
     plain, matched = parity(checkpoint, path, 2)
     assert matched < PARITY, (plain, matched)
 

@@ -206,6 +206,29 @@ def test_skeleton_cd_loss_value_and_batch_independence():
     assert p.grad.abs().sum() > 0
 
 
+def test_skeleton_radius_loss_matches_brute_force_and_trains_the_radii_only():
+    rng = np.random.default_rng(3)
+    pred, gt = rng.normal(size=(2, 30, 3)), rng.normal(size=(2, 40, 3))
+    rp, rg = rng.uniform(0.01, 0.05, (2, 30)), rng.uniform(0.01, 0.05, (2, 40))
+    expected = []
+    for b in range(2):
+        d = ((pred[b][:, None] - gt[b][None]) ** 2).sum(-1)  # (30, 40)
+        expected.append(np.abs(rp[b] - rg[b][d.argmin(1)]).mean() + np.abs(rg[b] - rp[b][d.argmin(0)]).mean())
+    f = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
+    centres, radii = f(pred).requires_grad_(True), f(rp).requires_grad_(True)
+    value = losses.skeleton_radius_loss(centres, f(gt), radii, f(rg))
+    assert value.item() == pytest.approx(float(np.mean(expected)), rel=1e-5)
+    assert losses.skeleton_radius_loss(_twice(f(pred)), _twice(f(gt)), _twice(f(rp)), _twice(f(rg))).item() == \
+        pytest.approx(value.item(), rel=1e-6)
+    value.backward()
+    assert centres.grad is None  # the pairing is by the centres, and only the radii learn from it
+    assert radii.grad.abs().min() > 0  # each predicted radius is some true point's nearest, or has one
+    with_radii = losses.skeleton_cd_loss(f(pred), f(gt), f(rp), f(rg))
+    assert with_radii.item() == pytest.approx(losses.skeleton_cd_loss(f(pred), f(gt)).item() + value.item(), rel=1e-5)
+    with pytest.raises(ValueError, match="pred_radii"):
+        losses.skeleton_radius_loss(f(pred), f(gt), f(rp[:, :20]), f(rg))
+
+
 # --------------------------------------------------------------------------- variance
 
 def _branch(radius_at, count=50, ring=24, noise=0.0, seed=0):

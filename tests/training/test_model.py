@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
@@ -254,11 +255,51 @@ def test_dense_outside_skeleton_trains_the_skeleton_from_the_dense_points():
         assert all(g is not None and g.abs().sum() > 0 for g in grads) == flag
 
 
+def _with_radius_head(seed: int = 0) -> tuple[BranchCompletionModel, BranchCompletionModel]:
+    """(tiny model with the radius head, the same weights without it), both in eval mode."""
+    plain = _model(TINY, seed).eval()
+    headed = _model(ModelConfig.tiny(skeleton_radius_head=True), seed).eval()
+    missing = headed.load_state_dict(plain.state_dict(), strict=False).missing_keys
+    assert missing and all(k.startswith("skeleton_head.radius_scale.") for k in missing)
+    return headed, plain
+
+
+def test_skeleton_radius_head_starts_as_the_published_radii_and_stays_within_its_bound():
+    headed, plain = _with_radius_head()
+    partial = _cloud(2, TINY.input_points)
+    with torch.no_grad():
+        base, out = plain(partial), headed(partial)
+        for name in ("dense", "skeleton", "skeleton_radii"):
+            torch.testing.assert_close(out[name], base[name])
+        last = headed.skeleton_head.radius_scale[-1]
+        bound = headed.skeleton_head.RADIUS_SCALE_LOG_BOUND
+        for sign in (1.0, -1.0):
+            last.bias.fill_(sign * 100.0)
+            scaled = headed(partial)
+            torch.testing.assert_close(scaled["skeleton_radii"], base["skeleton_radii"] * np.exp(sign * bound))
+            torch.testing.assert_close(scaled["skeleton"], base["skeleton"])
+
+
+def test_radius_loss_trains_the_radius_head_not_where_the_skeleton_points_sit():
+    from training import losses
+
+    headed, _ = _with_radius_head()
+    with torch.no_grad():  # a head that has begun to learn, so the gradient reaches its first layers
+        headed.skeleton_head.radius_scale[-1].weight.normal_(0.0, 0.1)
+    out = headed.train()(_cloud(2, TINY.input_points))
+    true_centres, true_radii = _cloud(2, 40, seed=5), torch.full((2, 40), 0.1)
+    losses.skeleton_radius_loss(out["skeleton"], true_centres, out["skeleton_radii"], true_radii).backward()
+    head = headed.skeleton_head
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in head.radius_scale.parameters())
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in head.net.parameters())
+
+
 def test_config_validation_and_round_trip():
     with pytest.raises(ValueError, match="multiple of queries"):
         ModelConfig.tiny(dense_points=500)
-    with pytest.raises(ValueError, match="dense_outside_skeleton needs the skeleton"):
-        ModelConfig.tiny(dense_outside_skeleton=True, skeleton=False)
+    for option in ("dense_outside_skeleton", "skeleton_radius_head"):
+        with pytest.raises(ValueError, match=f"{option} needs the skeleton"):
+            ModelConfig.tiny(skeleton=False, **{option: True})
     paper = ModelConfig.paper()
     assert paper.dense_per_query == 32
     as_json_like = {k: list(v) if isinstance(v, tuple) else v for k, v in paper.to_dict().items()}

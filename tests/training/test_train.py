@@ -53,11 +53,11 @@ def test_tiny_model_overfits_one_branch_on_cpu(branch_dataset):
 def test_every_loss_term_gives_the_completion_network_a_gradient(branch_dataset):
     torch.manual_seed(1)
     config = tiny("joint-gsv")
-    config = replace(config, loss=replace(config.loss, surface=1.0, balance=1.0, interior=1.0))
+    config = replace(config, loss=replace(config.loss, surface=1.0, balance=1.0, interior=1.0, skeleton_radius=1.0))
     run, batch, outputs = stage_two_outputs(config, branch_dataset)
     terms = generator_losses(outputs, batch, run, epoch=0)
     assert {"cd_coarse", "cd_dense", "denoise", "repulsion", "skeleton", "gan", "variance", "surface",
-            "balance", "interior"} <= set(terms)
+            "balance", "interior", "skeleton_radius"} <= set(terms)
     parameters = [p for p in run.model.parameters() if p.requires_grad]
     for name, term in terms.items():
         if name == "total":
@@ -101,6 +101,11 @@ def test_stage_two_skeleton_term_supervises_the_radii(branch_dataset):
     assert float(radius_gradient.abs().sum()) > 0
     run.config = replace(config, loss=replace(config.loss, skeleton_radii=False))
     assert generator_losses(outputs, batch, run, epoch=0)["skeleton"].item() == pytest.approx(centres_only.item(), rel=1e-6)
+    run.config = replace(config, loss=replace(config.loss, skeleton_radius=2.0))
+    own = generator_losses(outputs, batch, run, epoch=0)["skeleton_radius"]
+    radius_only = losses.skeleton_radius_loss(outputs["skeleton"], batch["skeleton"], outputs["skeleton_radii"],
+                                              batch["skeleton_radii"])
+    assert own.item() == pytest.approx(2.0 * radius_only.item(), rel=1e-6) and own.item() > 0
 
 
 def test_no_adversarial_weight_builds_and_trains_no_discriminator(branch_dataset, tmp_path):
@@ -177,7 +182,7 @@ def test_the_adversarial_term_waits_for_its_epoch_and_the_log_has_every_term(bra
         for term in ("cd_coarse", "denoise", "repulsion", "skeleton", "variance", "discriminator"):
             # Repulsion is 0 while no two dense points are closer than its radius.
             assert 0 <= float(row[f"train_{term}"]) < float("inf"), term
-    for term in ("surface", "balance", "interior"):
+    for term in ("surface", "balance", "interior", "skeleton_radius"):
         assert rows[1][f"train_{term}"] == "", term  # off unless its weight is set
     logged = sum(float(v) for k, v in rows[1].items() if k.startswith("train_") and v != ""
                  and k not in ("train_total", "train_discriminator"))
