@@ -61,9 +61,10 @@ class LossSettings:
     # published code does. Runs 1-18 (docs/training.md) trained the centres only, so their radii were never
     # supervised (run 3: 9.6 mm off on validation; runs 19-20 with it, 3.4-4.6); false reproduces them.
     skeleton_radii: bool = True
-    # Stage 2: losses.skeleton_radius_loss again at its own weight (0 keeps it off). At the skeleton term's
-    # 0.01 the radii of runs 19-29 stayed 3.4-4.6 mm off, and the dense points cannot be placed on the
-    # model's own tube (dense_outside_skeleton) before its radii are right.
+    # Stage 2: losses.skeleton_radius_loss on the model's radii at its own weight (0 keeps it off). At the
+    # skeleton term's 0.01 the radii of runs 19-29 stayed 3.4-4.6 mm off, and the dense points cannot be
+    # placed on the model's own tube (dense_outside_skeleton) before its radii are right. With
+    # [model] skeleton_radius_head it trains the head only, and the skeleton term the published radius.
     skeleton_radius: float = 0.0
     variance: float = 10.0
     variance_from_epoch: int = 0  # in stage 2; stage 1 never uses the variance loss

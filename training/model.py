@@ -87,8 +87,9 @@ class ModelConfig:
     skeleton_hidden: tuple[int, int] = (512, 256)
     # False: the published radii, each the weighted mean distance of the coarse points from the skeleton,
     # thick wherever the coarse points are loose (docs/training.md, session 23). True: a head per skeleton
-    # point scales that radius by exp(+-2) from its own feature, so the radius loss trains the head, not
-    # where the skeleton points sit (the base radius and the weights are detached for it).
+    # point scales that radius by exp(+-2) from its own feature and the radius itself. The published radius
+    # is still trained by the published losses (training also returns it as skeleton_base_radii); the
+    # head, which sees it detached, by loss.skeleton_radius, so that term does not move the skeleton.
     skeleton_radius_head: bool = False
     skeleton: bool = True
     denoise_queries: int = 64
@@ -564,12 +565,13 @@ class SkeletonHead(nn.Module):
     """Point2Skeleton: K softmax weights over the Q coarse points give skeleton points and radii.
 
     skeleton_j = sum_i w_ij p_i (a convex combination, so inside the coarse hull);
-    radius_j = sum_i w_ij min_l |p_i - skeleton_l| (non-negative), with config.skeleton_radius_head
-    times exp(c_j), c_j in (-2, 2) from the skeleton point's own feature sum_i w_ij q_i.
+    base radius_j = sum_i w_ij min_l |p_i - skeleton_l| (non-negative); with config.skeleton_radius_head
+    the radius is base_j exp(c_j), c_j in (-2, 2) from the skeleton point's own feature sum_i w_ij q_i
+    and log base_j, all detached.
     """
 
-    # The correction's bound: e^2 either way covers the base radii measured (run 26's first epochs read
-    # 8-12 mm thick), and an unbounded exponent would let one bad step send a radius to infinity.
+    # The correction's bound: an unbounded exponent would let one bad step send a radius to infinity,
+    # and e^2 either way covers the published radius's errors (run 23: +1.7 mm on 5 mm radii).
     RADIUS_SCALE_LOG_BOUND = 2.0
 
     def __init__(self, config: ModelConfig):
@@ -577,27 +579,30 @@ class SkeletonHead(nn.Module):
         self.net = mlp([config.global_dim + config.encoder_dim + 3, *config.skeleton_hidden, config.skeleton_points])
         self.radius_scale = None
         if config.skeleton_radius_head:
-            self.radius_scale = mlp([config.global_dim + config.encoder_dim + 3, *config.skeleton_hidden, 1])
+            self.radius_scale = mlp([config.global_dim + config.encoder_dim + 4, *config.skeleton_hidden, 1])
             # Zero at the start, so the head begins as the published radius.
             nn.init.zeros_(self.radius_scale[-1].weight)
             nn.init.zeros_(self.radius_scale[-1].bias)
 
     def forward(self, global_feature, q, xyz):
-        """(B, G), q (B, Q, D), xyz (B, Q, 3) -> skeleton (B, K, 3), radii (B, K), weights (B, Q, K)."""
+        """(B, G), q (B, Q, D), xyz (B, Q, 3) -> skeleton (B, K, 3), radii (B, K), weights (B, Q, K), base radii (B, K)."""
         expanded = global_feature.unsqueeze(1).expand(-1, q.shape[1], -1)
         weights = self.net(torch.cat([expanded, q, xyz], dim=-1)).softmax(dim=1)
         skeleton = weights.transpose(1, 2) @ xyz
         nearest = ops.square_distances(xyz, skeleton).amin(dim=-1).clamp_min(1e-12).sqrt()  # B Q
-        radii = (weights.transpose(1, 2) @ nearest.unsqueeze(-1)).squeeze(-1)
+        base = (weights.transpose(1, 2) @ nearest.unsqueeze(-1)).squeeze(-1)
+        radii = base
         if self.radius_scale is not None:
-            radii = radii.detach() * self._radius_factor(global_feature, q, skeleton, weights.detach())
-        return skeleton, radii, weights
+            radii = base.detach() * self._radius_factor(global_feature, q, skeleton.detach(), weights.detach(),
+                                                        base.detach())
+        return skeleton, radii, weights, base
 
-    def _radius_factor(self, global_feature, q, skeleton, weights):
-        """exp(c) (B, K) of each skeleton point, from its pooled feature (B, K, D), the global one and its place."""
+    def _radius_factor(self, global_feature, q, skeleton, weights, base):
+        """exp(c) (B, K) of each skeleton point, from its pooled feature (B, K, D), the global one, its place and radius."""
         pooled = weights.transpose(1, 2) @ q
         expanded = global_feature.unsqueeze(1).expand(-1, skeleton.shape[1], -1)
-        log_scale = self.radius_scale(torch.cat([expanded, pooled, skeleton.detach()], dim=-1)).squeeze(-1)
+        log_base = base.clamp_min(1e-6).log().unsqueeze(-1)
+        log_scale = self.radius_scale(torch.cat([expanded, pooled, skeleton, log_base], dim=-1)).squeeze(-1)
         bound = self.RADIUS_SCALE_LOG_BOUND
         return torch.exp(bound * torch.tanh(log_scale / bound))
 
@@ -626,6 +631,8 @@ class BranchCompletionModel(nn.Module):
         `complete` given it is AdaPoinTr's target, the S nearest complete points of each centre
         (T = S); without it, the T = max(1, S * N // dense_points) nearest partial points of the
         clean centre (the partial patch covering about the same area).
+    In training mode with config.skeleton_radius_head it also returns skeleton_base_radii (B, K): the
+    published radius that the head corrects, for the published losses to train.
     """
 
     def __init__(self, config: ModelConfig = ModelConfig()):
@@ -707,8 +714,11 @@ class BranchCompletionModel(nn.Module):
         """Skeleton branch: queries -> decoder -> Point2Skeleton head."""
         queries = self.skeleton_query_generator(global_feature, coarse) * scores
         q = self.skeleton_decoder(queries, coarse, memory, memory_xyz)
-        skeleton, radii, weights = self.skeleton_head(global_feature, q, coarse)
-        return {"skeleton": skeleton, "skeleton_radii": radii, "skeleton_weights": weights}
+        skeleton, radii, weights, base = self.skeleton_head(global_feature, q, coarse)
+        out = {"skeleton": skeleton, "skeleton_radii": radii, "skeleton_weights": weights}
+        if self.training and self.config.skeleton_radius_head:
+            out["skeleton_base_radii"] = base
+        return out
 
 
 # ----------------------------------------------------------------------------- discriminator

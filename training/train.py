@@ -95,11 +95,12 @@ def generator_losses(outputs: dict, batch: dict, run: Run, epoch: int) -> dict[s
         terms["denoise"] = w.denoise * losses.denoise_loss(outputs["denoise_pred"], outputs["denoise_target"])
     if config.uses_skeleton:
         terms["repulsion"] = w.repulsion * losses.repulsion_loss(random_subset(outputs["dense"], w.repulsion_points))
+        # With the radius head the published losses train the published radius, and skeleton_radius the head.
+        published_radii = outputs.get("skeleton_base_radii", outputs["skeleton_radii"])
         if run.stage == 1:
-            terms["skeleton"] = w.skeleton * losses.skeleton_sampling_loss(
-                outputs["skeleton"], outputs["skeleton_radii"], complete)
+            terms["skeleton"] = w.skeleton * losses.skeleton_sampling_loss(outputs["skeleton"], published_radii, complete)
         else:
-            radii = (outputs["skeleton_radii"], batch["skeleton_radii"]) if w.skeleton_radii else (None, None)
+            radii = (published_radii, batch["skeleton_radii"]) if w.skeleton_radii else (None, None)
             terms["skeleton"] = w.skeleton * losses.skeleton_cd_loss(outputs["skeleton"], batch["skeleton"], *radii)
             if w.skeleton_radius > 0:
                 terms["skeleton_radius"] = w.skeleton_radius * losses.skeleton_radius_loss(

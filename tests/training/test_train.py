@@ -108,6 +108,29 @@ def test_stage_two_skeleton_term_supervises_the_radii(branch_dataset):
     assert own.item() == pytest.approx(2.0 * radius_only.item(), rel=1e-6) and own.item() > 0
 
 
+def test_with_the_radius_head_the_skeleton_term_trains_the_published_radius_and_its_own_term_the_head(
+        branch_dataset):
+    torch.manual_seed(4)
+    config = tiny("joint-gsv")
+    config = replace(config, model=replace(config.model, skeleton_radius_head=True),
+                     loss=replace(config.loss, skeleton_radius=1.0))
+    run, batch, outputs = stage_two_outputs(config, branch_dataset)
+    head = run.model.skeleton_head
+    # A fresh head is the published radius; give it a correction, as after some training.
+    torch.testing.assert_close(outputs["skeleton_base_radii"], outputs["skeleton_radii"])
+    with torch.no_grad():
+        head.radius_scale[-1].weight.normal_(0.0, 0.1)
+    outputs = run.model.train()(batch["partial"], batch["complete"])
+    terms = generator_losses(outputs, batch, run, epoch=0)
+
+    def reaches(term, module):
+        grads = torch.autograd.grad(term, list(module.parameters()), retain_graph=True, allow_unused=True)
+        return any(g is not None and g.abs().sum() > 0 for g in grads)
+
+    assert reaches(terms["skeleton"], head.net) and not reaches(terms["skeleton"], head.radius_scale)
+    assert reaches(terms["skeleton_radius"], head.radius_scale) and not reaches(terms["skeleton_radius"], head.net)
+
+
 def test_no_adversarial_weight_builds_and_trains_no_discriminator(branch_dataset, tmp_path):
     config = tiny("joint-gsv")
     config = replace(config, loss=replace(config.loss, gan=0.0))
