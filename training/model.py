@@ -87,7 +87,7 @@ class ModelConfig:
     skeleton_hidden: tuple[int, int] = (512, 256)
     # False: the published radii, each the weighted mean distance of the coarse points from the skeleton,
     # thick wherever the coarse points are loose (docs/training.md, session 23). True: a head per skeleton
-    # point scales that radius by exp(+-2) from its own feature and the radius itself. The published radius
+    # point scales that radius by exp(c) from its own feature and the radius itself. The published radius
     # is still trained by the published losses (training also returns it as skeleton_base_radii); the
     # head, which sees it detached, by loss.skeleton_radius, so that term does not move the skeleton.
     skeleton_radius_head: bool = False
@@ -566,13 +566,15 @@ class SkeletonHead(nn.Module):
 
     skeleton_j = sum_i w_ij p_i (a convex combination, so inside the coarse hull);
     base radius_j = sum_i w_ij min_l |p_i - skeleton_l| (non-negative); with config.skeleton_radius_head
-    the radius is base_j exp(c_j), c_j in (-2, 2) from the skeleton point's own feature sum_i w_ij q_i
-    and log base_j, all detached.
+    the radius is base_j exp(c_j), c_j from the skeleton point's own feature sum_i w_ij q_i and
+    log base_j, all detached.
     """
 
-    # The correction's bound: an unbounded exponent would let one bad step send a radius to infinity,
-    # and e^2 either way covers the published radius's errors (run 23: +1.7 mm on 5 mm radii).
-    RADIUS_SCALE_LOG_BOUND = 2.0
+    # Only a guard against overflow on scans unlike the training data: a bound that training can reach
+    # stops the head. Under tanh(c / 2) * 2 the early base radii, 2-3 times too thick, drove c past the
+    # bound, where tanh is flat, and the radii stayed e^-2 of the base (run 30's first tries, 1.7 mm on
+    # 4.8 mm radii).
+    RADIUS_SCALE_LOG_LIMIT = 8.0
 
     def __init__(self, config: ModelConfig):
         super().__init__()
@@ -603,8 +605,7 @@ class SkeletonHead(nn.Module):
         expanded = global_feature.unsqueeze(1).expand(-1, skeleton.shape[1], -1)
         log_base = base.clamp_min(1e-6).log().unsqueeze(-1)
         log_scale = self.radius_scale(torch.cat([expanded, pooled, skeleton, log_base], dim=-1)).squeeze(-1)
-        bound = self.RADIUS_SCALE_LOG_BOUND
-        return torch.exp(bound * torch.tanh(log_scale / bound))
+        return torch.exp(log_scale.clamp(-self.RADIUS_SCALE_LOG_LIMIT, self.RADIUS_SCALE_LOG_LIMIT))
 
 
 # ----------------------------------------------------------------------------- model

@@ -264,7 +264,7 @@ def _with_radius_head(seed: int = 0) -> tuple[BranchCompletionModel, BranchCompl
     return headed, plain
 
 
-def test_skeleton_radius_head_starts_as_the_published_radii_and_stays_within_its_bound():
+def test_skeleton_radius_head_starts_as_the_published_radii_and_cannot_overflow():
     headed, plain = _with_radius_head()
     partial = _cloud(2, TINY.input_points)
     with torch.no_grad():
@@ -272,11 +272,12 @@ def test_skeleton_radius_head_starts_as_the_published_radii_and_stays_within_its
         for name in ("dense", "skeleton", "skeleton_radii"):
             torch.testing.assert_close(out[name], base[name])
         last = headed.skeleton_head.radius_scale[-1]
-        bound = headed.skeleton_head.RADIUS_SCALE_LOG_BOUND
-        for sign in (1.0, -1.0):
-            last.bias.fill_(sign * 100.0)
+        limit = headed.skeleton_head.RADIUS_SCALE_LOG_LIMIT
+        for log_scale in (1.5, -1.5, 1000.0, -1000.0):
+            last.bias.fill_(log_scale)
             scaled = headed(partial)
-            torch.testing.assert_close(scaled["skeleton_radii"], base["skeleton_radii"] * np.exp(sign * bound))
+            factor = np.exp(np.clip(log_scale, -limit, limit))
+            torch.testing.assert_close(scaled["skeleton_radii"], base["skeleton_radii"] * factor)
             torch.testing.assert_close(scaled["skeleton"], base["skeleton"])
 
 
