@@ -131,6 +131,33 @@ def test_with_the_radius_head_the_skeleton_term_trains_the_published_radius_and_
     assert reaches(terms["skeleton_radius"], head.radius_scale) and not reaches(terms["skeleton_radius"], head.net)
 
 
+def test_the_radius_head_learns_a_samples_radii_from_a_base_far_too_thick(branch_dataset):
+    from training import losses
+
+    torch.manual_seed(0)
+    config = tiny("joint-gsv")
+    config = replace(config, model=replace(config.model, skeleton_radius_head=True))
+    run, batch, _ = stage_two_outputs(config, branch_dataset)
+    optimizer = torch.optim.Adam(run.model.parameters(), lr=5e-4)
+    history = []
+    for _ in range(50):
+        out = run.model(batch["partial"], batch["complete"])
+        loss = losses.skeleton_radius_loss(out["skeleton"], batch["skeleton"], out["skeleton_radii"],
+                                           batch["skeleton_radii"])
+        base = losses.skeleton_radius_loss(out["skeleton"], batch["skeleton"], out["skeleton_base_radii"],
+                                           batch["skeleton_radii"])
+        history.append((loss.item(), base.item()))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    (first, first_base), (last, last_base) = history[0], history[-1]
+    assert first == pytest.approx(first_base)  # the head starts as the published radius
+    # An untrained base is off by more than three true radii (the loss sums both directions), and nothing
+    # here trains it; the head still learns.
+    assert first / 2 > 3 * batch["skeleton_radii"].mean() and last_base > first / 2
+    assert last < first / 10, history[::10]
+
+
 def test_no_adversarial_weight_builds_and_trains_no_discriminator(branch_dataset, tmp_path):
     config = tiny("joint-gsv")
     config = replace(config, loss=replace(config.loss, gan=0.0))
