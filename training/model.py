@@ -571,9 +571,7 @@ class SkeletonHead(nn.Module):
     """
 
     # Only a guard against overflow on scans unlike the training data: a bound that training can reach
-    # stops the head. Under tanh(c / 2) * 2 the early base radii, 2-3 times too thick, drove c past the
-    # bound, where tanh is flat, and the radii stayed e^-2 of the base (run 30's first tries, 1.7 mm on
-    # 4.8 mm radii).
+    # stops the head (under e^+-2 via tanh, run 30's early, too thick base radii held c on the flat part).
     RADIUS_SCALE_LOG_LIMIT = 8.0
 
     def __init__(self, config: ModelConfig):
@@ -593,10 +591,10 @@ class SkeletonHead(nn.Module):
         skeleton = weights.transpose(1, 2) @ xyz
         nearest = ops.square_distances(xyz, skeleton).amin(dim=-1).clamp_min(1e-12).sqrt()  # B Q
         base = (weights.transpose(1, 2) @ nearest.unsqueeze(-1)).squeeze(-1)
-        radii = base
-        if self.radius_scale is not None:
-            radii = base.detach() * self._radius_factor(global_feature, q, skeleton.detach(), weights.detach(),
-                                                        base.detach())
+        if self.radius_scale is None:
+            return skeleton, base, weights, base
+        fixed = base.detach()
+        radii = fixed * self._radius_factor(global_feature, q, skeleton.detach(), weights.detach(), fixed)
         return skeleton, radii, weights, base
 
     def _radius_factor(self, global_feature, q, skeleton, weights, base):

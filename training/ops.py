@@ -424,9 +424,9 @@ def _local_axes(centres: Tensor) -> tuple[Tensor, Tensor]:
 
 def _from_local_axis(points: Tensor, centres: Tensor, axis: Tensor, index: Tensor) -> tuple[Tensor, Tensor]:
     """(B, N, 3) points, (B, N) index of their centre -> (B, N, 3) vector from that centre's axis, (B, N) offset along it."""
-    rel = points - gather_points(centres, index)
-    along = (rel * gather_points(axis, index)).sum(-1)
-    return rel - along.unsqueeze(-1) * gather_points(axis, index), along
+    rel, direction = points - gather_points(centres, index), gather_points(axis, index)
+    along = (rel * direction).sum(-1)
+    return rel - along.unsqueeze(-1) * direction, along
 
 
 def axis_offsets(points: Tensor, centres: Tensor, radii: Tensor, reach: float) -> tuple[Tensor, Tensor, Tensor]:
