@@ -43,6 +43,10 @@ class TrainSettings:
     # Each training item also turned about the vertical axis by a uniform angle (a scanner elsewhere
     # around the tree); off reproduces the runs before session 19.
     rotate_about_z: bool = False
+    # With [model] dense_outside_skeleton: the training steps of earlier epochs do not push, so that the
+    # dense points are not put onto the model's tube before its radii are right (docs/training.md, run 31).
+    # Validation, the checkpoints and inference push from the start.
+    dense_outside_skeleton_from_epoch: int = 0
     fscore_threshold_m: float = 0.01  # in normalised units for validation; evaluate reports metres
 
 
@@ -179,9 +183,12 @@ def config_from_dict(document: dict, source: str, variant: str | None = None) ->
         raise ConfigError(f"{source}: variant {chosen!r} is not one of {', '.join(VARIANTS)}")
     model = _section(ModelConfig, document.get("model", {}), "model", source)
     model = replace(model, skeleton=chosen != "adapointr") if hasattr(model, "skeleton") else model
+    train = _section(TrainSettings, document.get("train", {}), "train", source)
+    if train.dense_outside_skeleton_from_epoch and not getattr(model, "dense_outside_skeleton", False):
+        raise ConfigError(f"{source}: [train] dense_outside_skeleton_from_epoch needs [model] "
+                          "dense_outside_skeleton = true")
     return TrainingConfig(
-        source=source, size=str(document.get("size", Path(source).stem)), variant=chosen, model=model,
-        train=_section(TrainSettings, document.get("train", {}), "train", source),
+        source=source, size=str(document.get("size", Path(source).stem)), variant=chosen, model=model, train=train,
         loss=_section(LossSettings, document.get("loss", {}), "loss", source),
     )
 

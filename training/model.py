@@ -673,8 +673,12 @@ class BranchCompletionModel(nn.Module):
         return jittered, target
 
     def forward(self, partial: torch.Tensor, complete: torch.Tensor | None = None,
-                denoise_points: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-        """partial (B, N, 3) -> dict (see the class docstring); complete / denoise_points: training only."""
+                denoise_points: torch.Tensor | None = None, push_out_of_tube: bool = True) -> dict[str, torch.Tensor]:
+        """partial (B, N, 3) -> dict (see the class docstring); complete / denoise_points: training only.
+
+        push_out_of_tube False skips config.dense_outside_skeleton's push: training steps before
+        [train] dense_outside_skeleton_from_epoch, while the radii are still wrong to push onto.
+        """
         c = self.config
         proxy_xyz, proxy_features = self.grouper(partial)
         memory = self.encoder(proxy_xyz, proxy_features)
@@ -695,7 +699,7 @@ class BranchCompletionModel(nn.Module):
         out = {"coarse": coarse}
         if c.skeleton:
             out.update(self._skeleton(global_feature, coarse, scores, memory, proxy_xyz))
-        if c.dense_outside_skeleton:
+        if c.dense_outside_skeleton and push_out_of_tube:
             flat = ops.push_out_of_tube(points.flatten(1, 2), out["skeleton"], out["skeleton_radii"])
             points = flat.reshape(points.shape)
 

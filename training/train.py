@@ -136,7 +136,8 @@ def train_step(run: Run, batch: dict, epoch: int) -> dict[str, float]:
     autocast = (torch.autocast("cuda", dtype=torch.float16) if run.scaler.is_enabled() else nullcontext())
     with autocast:
         # The complete cloud gives the denoising queries their target patches (AdaPoinTr's scheme).
-        outputs = run.model(batch["partial"], batch["complete"])
+        outputs = run.model(batch["partial"], batch["complete"],
+                            push_out_of_tube=epoch >= run.config.train.dense_outside_skeleton_from_epoch)
     d_loss = None
     if run.discriminator is not None:
         run.discriminator.train()

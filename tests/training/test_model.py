@@ -247,6 +247,16 @@ def test_dense_outside_skeleton_leaves_no_generated_point_inside_its_own_tube():
     torch.testing.assert_close(out["dense"][inside][:, :2].norm(dim=1), torch.full((int(inside.sum()),), 0.1))
 
 
+def test_dense_outside_skeleton_skipped_for_a_step_is_the_published_head():
+    partial = _cloud(2, TINY.input_points)
+    model = _on_the_cloud_axis(_model(ModelConfig.tiny(dense_outside_skeleton=True))).eval()
+    skipped, pushed = model(partial, push_out_of_tube=False), model(partial)
+    plain = _on_the_cloud_axis(_model(TINY)).eval()(partial)
+    for name in plain:
+        torch.testing.assert_close(skipped[name], plain[name])
+    assert (pushed["dense"] - plain["dense"]).abs().amax() > 0.01
+
+
 def test_dense_outside_skeleton_trains_the_skeleton_from_the_dense_points():
     for flag in (False, True):
         model = _on_the_cloud_axis(_model(ModelConfig.tiny(dense_outside_skeleton=flag))).train()

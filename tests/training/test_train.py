@@ -158,6 +158,40 @@ def test_the_radius_head_learns_a_samples_radii_from_a_base_far_too_thick(branch
     assert last < first / 10, history[::10]
 
 
+def test_the_push_out_of_the_tube_waits_for_its_epoch_in_training_not_in_validation(branch_dataset, monkeypatch):
+    from torch.utils.data import DataLoader
+
+    from training import ops
+    from training.train import validate
+
+    pushes = []
+    push = ops.push_out_of_tube
+    monkeypatch.setattr(ops, "push_out_of_tube", lambda *args: pushes.append(1) or push(*args))
+    config = tiny("joint-gsv", dense_outside_skeleton_from_epoch=2)
+    config = replace(config, model=replace(config.model, dense_outside_skeleton=True))
+    run = build_run(config, 2, torch.device("cpu"))
+    dataset = BranchDataset(branch_dataset, "train", config.model.input_points, augment=False, seed=0)
+    batch = collate([dataset[0], dataset[1]])
+    counts = []
+    for epoch in (0, 1, 2, 3):
+        train_step(run, batch, epoch)
+        counts.append(len(pushes))
+    assert counts == [0, 0, 1, 2]
+    validate(run, DataLoader(dataset, batch_size=2, collate_fn=collate))
+    assert len(pushes) == 2 + (len(dataset) + 1) // 2  # validation measures the model as inference runs it
+
+
+def test_a_push_epoch_without_the_push_is_refused_by_name():
+    from training.config import ConfigError, config_from_dict
+
+    document = {"model": {}, "train": {"dense_outside_skeleton_from_epoch": 5}}
+    with pytest.raises(ConfigError, match=r"bad.toml: \[train\] dense_outside_skeleton_from_epoch needs \[model\] "
+                                          "dense_outside_skeleton = true"):
+        config_from_dict(document, "bad.toml")
+    document["model"]["dense_outside_skeleton"] = True
+    assert config_from_dict(document, "good.toml").train.dense_outside_skeleton_from_epoch == 5
+
+
 def test_no_adversarial_weight_builds_and_trains_no_discriminator(branch_dataset, tmp_path):
     config = tiny("joint-gsv")
     config = replace(config, loss=replace(config.loss, gan=0.0))
