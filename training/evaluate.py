@@ -9,7 +9,8 @@ isolate: how far the dense points near the primary branch (within SURFACE_REACH_
 true axis) lie from its true surface, as a mean absolute and a mean signed value (negative:
 the completion reads the branch thin); null for a view with no point near the axis. The same
 for the partial (the model's 2048 input points) says whether the completion's surface is better
-than the scan's.
+than the scan's. Each skeleton radius is compared with its nearest true centre's, as an absolute
+and a signed mean in mm.
 """
 
 from __future__ import annotations
@@ -74,6 +75,7 @@ def _batch_records(model, batch: dict, view: int, with_skeleton: bool) -> list[d
         _, nearest = ops.nearest_neighbour(skeleton, true_skeleton)
         matched = torch.gather(true_radii, 1, nearest)
         metrics["skeleton_radius_mae_mm"] = 1000 * (radii - matched).abs().mean(dim=1)
+        metrics["skeleton_radius_bias_mm"] = 1000 * (radii - matched).mean(dim=1)  # negative: radii too thin
     value = lambda v: None if math.isnan(v) else v  # noqa: E731
     return [{"sample_id": batch["sample_id"][i], "view": view, **{k: value(float(v[i])) for k, v in metrics.items()}}
             for i in range(len(dense))]

@@ -334,7 +334,8 @@ def test_evaluate_reports_metres_for_every_sample_and_view(branch_dataset, tmp_p
     assert result["samples"] == 2 and result["views"] == 2 and len(result["records"]) == 4
     summary = result["summary"]
     assert {"cd_l1_x1000", "cd_l2_x1000", "fscore", "surface_offset_mm", "surface_bias_mm", "partial_surface_offset_mm",
-            "partial_surface_bias_mm", "skeleton_cd_l1_x1000", "skeleton_radius_mae_mm"} <= set(summary)
+            "partial_surface_bias_mm", "skeleton_cd_l1_x1000", "skeleton_radius_mae_mm",
+            "skeleton_radius_bias_mm"} <= set(summary)
     # an untrained tiny model on tubes of 30-60 cm: CD-l1 of centimetres, not of normalised units
     assert 1 < summary["cd_l1_x1000"] < 500 and 0 <= summary["fscore"] <= 1
 
@@ -367,3 +368,19 @@ def test_evaluate_surface_offset_is_millimetres_off_the_true_surface(branch_data
         assert b["surface_bias_mm"] == pytest.approx(-200 * radii.mean(), rel=0.03)
         assert b["surface_offset_mm"] == pytest.approx(-b["surface_bias_mm"], rel=1e-5)
         assert a["partial_surface_offset_mm"] == b["partial_surface_offset_mm"] < 0.05  # the fixture's views lie on the tube
+
+
+def test_evaluate_reads_radii_half_again_too_thick_as_half_the_true_radius_in_mm(branch_dataset):
+    from training.evaluate import _batch_records
+
+    dataset = BranchDataset(branch_dataset, "train", 2048, augment=False, seed=0)
+    batch = collate([dataset[0], dataset[1]])
+    thick = lambda partial: {"dense": batch["complete"], "skeleton": batch["skeleton"],  # noqa: E731
+                             "skeleton_radii": 1.5 * batch["skeleton_radii"]}
+    thin = lambda partial: {**thick(partial), "skeleton_radii": 0.5 * batch["skeleton_radii"]}  # noqa: E731
+    true_radius_mm = 1000 * (batch["skeleton_radii"] * batch["scale"][:, None]).mean(dim=1)
+    for i, (a, b) in enumerate(zip(_batch_records(thick, batch, 0, True), _batch_records(thin, batch, 0, True))):
+        assert a["skeleton_radius_mae_mm"] == pytest.approx(0.5 * float(true_radius_mm[i]), rel=1e-4)
+        assert a["skeleton_radius_bias_mm"] == pytest.approx(a["skeleton_radius_mae_mm"], rel=1e-6)
+        assert b["skeleton_radius_bias_mm"] == pytest.approx(-a["skeleton_radius_mae_mm"], rel=1e-4)
+        assert a["skeleton_cd_l1_x1000"] < 1e-3
