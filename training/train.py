@@ -269,6 +269,17 @@ def resume(run: Run, state: dict, source: str) -> None:
     torch.set_rng_state(state["torch_rng"])
 
 
+def initialise(run: Run, state: dict, source: str) -> None:
+    """Start a new run from a checkpoint's weights: the model's, and the discriminator's where both have one.
+
+    Optimisers, epoch and best validation start afresh. A fresh discriminator against a trained
+    completion takes over within epochs (docs/training.md, runs 28-29), so one that was saved is kept.
+    """
+    load_weights(run.model, state["model"], source)
+    if run.discriminator is not None and "discriminator" in state:
+        load_weights(run.discriminator, state["discriminator"], source)
+
+
 # --------------------------------------------------------------------------- the loop
 
 def seed_epoch(config: TrainingConfig, epoch: int, rank: int) -> None:
@@ -313,7 +324,7 @@ def train(config: TrainingConfig, data: Path, out: Path, stage: int = 1, init: P
         require_same_config(config, state["config"], out / "last.pt")
         resume(run, state, str(out / "last.pt"))
     elif init is not None:
-        load_weights(run.model, read_checkpoint(init)["model"], str(init))
+        initialise(run, read_checkpoint(init), str(init))
     if world > 1:
         run.model = nn.parallel.DistributedDataParallel(run.model, device_ids=[local_rank] if device.type == "cuda" else None)
         if run.discriminator is not None:
@@ -473,7 +484,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data", type=Path, required=True, help="a dataset folder (headless/generate.py --views)")
     parser.add_argument("--out", type=Path, required=True, help="the run folder")
     parser.add_argument("--stage", type=int, choices=(1, 2), default=1)
-    parser.add_argument("--init", type=Path, help="start from this checkpoint's weights (e.g. stage 1's best.pt)")
+    parser.add_argument("--init", type=Path, help="start from this checkpoint's weights, its discriminator's too "
+                        "where it has one (e.g. stage 1's best.pt)")
     parser.add_argument("--resume", action="store_true", help="continue RUN/last.pt where it stopped")
     parser.add_argument("--epochs", type=int, help="train until this many epochs in all (default: the config's)")
     parser.add_argument("--no-progress", action="store_true")

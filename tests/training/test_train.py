@@ -252,6 +252,23 @@ def test_a_checkpoint_older_than_skeleton_radii_resumes_without_them(branch_data
     assert main(["--config", str(older), "--resume", "--epochs", "2", *common]) == 0
 
 
+def test_init_starts_a_new_run_from_the_saved_completion_and_discriminator(branch_dataset, tmp_path):
+    config = tiny("joint-gsv")
+    train(config, branch_dataset, tmp_path / "first", stage=2, epochs=1, progress=False)
+    saved = torch.load(tmp_path / "first" / "last.pt", weights_only=True)
+    run = train(config, branch_dataset, tmp_path / "second", stage=2, init=tmp_path / "first" / "last.pt", epochs=0,
+                progress=False)
+    assert run.epoch == 0 and not run.optimizer.state  # a new run: optimisers and schedule start afresh
+    for module, key in ((run.model, "model"), (run.discriminator, "discriminator")):
+        for name, value in module.state_dict().items():
+            torch.testing.assert_close(value, saved[key][name])
+    del saved["discriminator"]
+    torch.save(saved, tmp_path / "no_discriminator.pt")
+    fresh = train(config, branch_dataset, tmp_path / "third", stage=2, init=tmp_path / "no_discriminator.pt",
+                  epochs=0, progress=False).discriminator.state_dict()
+    assert any(not torch.equal(fresh[k], run.discriminator.state_dict()[k]) for k in fresh)
+
+
 def test_the_adversarial_term_waits_for_its_epoch_and_the_log_has_every_term(branch_dataset, tmp_path):
     config = tiny("joint-gsv")
     config = replace(config, loss=replace(config.loss, gan_from_epoch=1, gan_points=256))
