@@ -45,18 +45,29 @@ class DatasetRun:
         return {"views": self.dataset.views, "seed": self.seed, "parameters": self.parameters(), "split": split}
 
     def start(self, jobs: list[TreeJob]) -> dict:
-        """Write the plan, or check that the one on disk is this run's (a rerun resumes it)."""
+        """Write the plan, or check that the one on disk is this run's (a rerun resumes it, a grown one extends it).
+
+        A plan that only adds training trees to the one on disk (--held-out-from-first N on an N-tree
+        dataset) replaces it: the finished trees keep their samples and the merge indexes them all anew.
+        """
         plan = self.plan(jobs)
         if not self.layout.plan_path.exists():
             return write_plan(self.layout, plan)
         on_disk = read_plan(self.layout.root)
         mine = json.loads(json.dumps({**plan, "split": split_lists(plan["split"])}))
         for key in ("views", "seed", "parameters", "split"):
+            if key == "split" and _only_adds_training_trees(on_disk[key], mine[key]):
+                return self._grow(plan) if on_disk[key] != mine[key] else on_disk
             if json.dumps(on_disk[key], sort_keys=True) != json.dumps(mine[key], sort_keys=True):
                 raise PlanMismatchError(
                     f"{self.layout.plan_path}: holds a dataset with other {key}; use a new --out or the same settings"
                 )
         return on_disk
+
+    def _grow(self, plan: dict) -> dict:
+        """Replace the plan with a grown one; the smaller dataset's manifest goes, since the merge rebuilds it."""
+        self.layout.manifest_path.unlink(missing_ok=True)
+        return write_plan(self.layout, plan)
 
     def split_of(self, tree_id: str) -> str:
         split = read_plan(self.layout.root)["split"]
@@ -91,6 +102,12 @@ class DatasetRun:
     def finish(self) -> dict:
         """Merge every tree's record into manifest.json and the PCN index."""
         return merge(self.layout.root)
+
+
+def _only_adds_training_trees(old: dict, new: dict) -> bool:
+    """Split lists {train, val, test}: new holds old's val and test exactly and every old training tree."""
+    same = lambda name: sorted(old.get(name, [])) == sorted(new.get(name, []))  # noqa: E731
+    return same("val") and same("test") and set(old.get("train", [])) <= set(new.get("train", []))
 
 
 def layout_for(out: Path, name: str | None, config: DatasetConfig) -> DatasetLayout:

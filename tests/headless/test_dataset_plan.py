@@ -60,3 +60,18 @@ def test_the_option_needs_views():
     assert parse_arguments(["--trees", "4", "--views", "2", "--held-out-from-first", "3"]).held_out_from_first == 3
     with pytest.raises(SystemExit):
         parse_arguments(["--trees", "4", "--held-out-from-first", "3"])
+
+
+def test_a_dataset_grows_in_place_when_the_run_only_adds_training_trees(tmp_path):
+    from real2sim.dataset import read_plan
+
+    small = dataset_run(tmp_path).start(jobs_of(16))["split"]
+    (tmp_path / "manifest.json").write_text("{}")  # the smaller dataset's merge, which the grown one rebuilds
+    grown = dataset_run(tmp_path, 16).start(jobs_of(36))["split"]
+    assert not (tmp_path / "manifest.json").exists()
+    assert grown == split_lists(dataset_run(tmp_path, 16).plan(jobs_of(36))["split"]) == read_plan(tmp_path)["split"]
+    assert len(grown["train"]) == len(small["train"]) + 20 and grown["test"] == small["test"]
+    with pytest.raises(PlanMismatchError, match="other split"):  # dropping training trees is not growing
+        dataset_run(tmp_path, 16).start(jobs_of(30))
+    with pytest.raises(PlanMismatchError, match="other split"):  # nor is holding out other trees
+        dataset_run(tmp_path).start(jobs_of(40))
