@@ -57,7 +57,8 @@ class DatasetRun:
         mine = json.loads(json.dumps({**plan, "split": split_lists(plan["split"])}))
         for key in ("views", "seed", "parameters", "split"):
             if key == "split" and _only_adds_training_trees(on_disk[key], mine[key]):
-                return self._grow(plan) if on_disk[key] != mine[key] else on_disk
+                grows = set(mine[key]["train"]) != set(on_disk[key].get("train", []))
+                return self._grow(plan) if grows else on_disk
             if json.dumps(on_disk[key], sort_keys=True) != json.dumps(mine[key], sort_keys=True):
                 raise PlanMismatchError(
                     f"{self.layout.plan_path}: holds a dataset with other {key}; use a new --out or the same settings"

@@ -71,6 +71,9 @@ def test_a_dataset_grows_in_place_when_the_run_only_adds_training_trees(tmp_path
     assert not (tmp_path / "manifest.json").exists()
     assert grown == split_lists(dataset_run(tmp_path, 16).plan(jobs_of(36))["split"]) == read_plan(tmp_path)["split"]
     assert len(grown["train"]) == len(small["train"]) + 20 and grown["test"] == small["test"]
+    (tmp_path / "manifest.json").write_text("{}")
+    assert dataset_run(tmp_path, 16).start(jobs_of(36))["split"] == grown  # a rerun resumes: nothing is dropped
+    assert (tmp_path / "manifest.json").exists()
     with pytest.raises(PlanMismatchError, match="other split"):  # dropping training trees is not growing
         dataset_run(tmp_path, 16).start(jobs_of(30))
     with pytest.raises(PlanMismatchError, match="other split"):  # nor is holding out other trees
