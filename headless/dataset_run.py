@@ -55,15 +55,18 @@ class DatasetRun:
             return write_plan(self.layout, plan)
         on_disk = read_plan(self.layout.root)
         mine = json.loads(json.dumps({**plan, "split": split_lists(plan["split"])}))
-        for key in ("views", "seed", "parameters", "split"):
-            if key == "split" and _only_adds_training_trees(on_disk[key], mine[key]):
-                grows = set(mine[key]["train"]) != set(on_disk[key].get("train", []))
-                return self._grow(plan) if grows else on_disk
+        for key in ("views", "seed", "parameters"):
             if json.dumps(on_disk[key], sort_keys=True) != json.dumps(mine[key], sort_keys=True):
-                raise PlanMismatchError(
-                    f"{self.layout.plan_path}: holds a dataset with other {key}; use a new --out or the same settings"
-                )
-        return on_disk
+                raise self._mismatch(key)
+        if not _only_adds_training_trees(on_disk["split"], mine["split"]):
+            raise self._mismatch("split")
+        grows = set(mine["split"]["train"]) != set(on_disk["split"].get("train", []))
+        return self._grow(plan) if grows else on_disk
+
+    def _mismatch(self, key: str) -> PlanMismatchError:
+        return PlanMismatchError(
+            f"{self.layout.plan_path}: holds a dataset with other {key}; use a new --out or the same settings"
+        )
 
     def _grow(self, plan: dict) -> dict:
         """Replace the plan with a grown one; the smaller dataset's manifest goes, since the merge rebuilds it."""
