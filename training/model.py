@@ -91,6 +91,11 @@ class ModelConfig:
     # is still trained by the published losses (training also returns it as skeleton_base_radii); the
     # head, which sees it detached, by loss.skeleton_radius, so that term does not move the skeleton.
     skeleton_radius_head: bool = False
+    # 0: the radius head sees its skeleton point's pooled feature, place and published radius. k > 0: also
+    # the log distances to the k nearest input (scan) points, nearest first: where the branch was scanned,
+    # the one direct sight of its surface (the coarse points behind the published radius are generated).
+    # Needs skeleton_radius_head.
+    skeleton_radius_scan_neighbours: int = 0
     skeleton: bool = True
     denoise_queries: int = 64
     denoise_noise_std: float = 0.01  # AdaPoinTr's jitter on unit-sphere coordinates
@@ -122,6 +127,11 @@ class ModelConfig:
         for option in ("dense_outside_skeleton", "skeleton_radius_head"):
             if getattr(self, option) and not self.skeleton:
                 problems.append(f"{option} needs the skeleton branch (skeleton = true)")
+        if self.skeleton_radius_scan_neighbours and not self.skeleton_radius_head:
+            problems.append("skeleton_radius_scan_neighbours needs the radius head (skeleton_radius_head = true)")
+        if not 0 <= self.skeleton_radius_scan_neighbours <= self.input_points:
+            problems.append(f"skeleton_radius_scan_neighbours {self.skeleton_radius_scan_neighbours} must be in "
+                            f"0..input_points {self.input_points}")
         if not 0 < self.queries <= self.coarse_points + self.fps_queries:
             problems.append(f"queries {self.queries} must be in 1..coarse_points + fps_queries")
         if self.generated_points <= 0 or self.generated_points % self.queries:
@@ -561,13 +571,20 @@ class DenseHead(nn.Module):
         return xyz.unsqueeze(2) + offsets
 
 
+def scan_log_distances(centres: torch.Tensor, scan: torch.Tensor, k: int) -> torch.Tensor:
+    """(B, K, 3) centres, (B, N, 3) scan -> (B, K, k) log of each centre's distances to its k nearest scan points, nearest first."""
+    square, _ = ops.knn(centres, scan, k)
+    return 0.5 * square.clamp_min(1e-12).log()
+
+
 class SkeletonHead(nn.Module):
     """Point2Skeleton: K softmax weights over the Q coarse points give skeleton points and radii.
 
     skeleton_j = sum_i w_ij p_i (a convex combination, so inside the coarse hull);
     base radius_j = sum_i w_ij min_l |p_i - skeleton_l| (non-negative); with config.skeleton_radius_head
     the radius is base_j exp(c_j), c_j from the skeleton point's own feature sum_i w_ij q_i and
-    log base_j, all detached.
+    log base_j (and, with config.skeleton_radius_scan_neighbours = k, the log distances to its k nearest
+    scan points), all detached.
     """
 
     # Only a guard against overflow on scans unlike the training data: a bound that training can reach
@@ -578,14 +595,19 @@ class SkeletonHead(nn.Module):
         super().__init__()
         self.net = mlp([config.global_dim + config.encoder_dim + 3, *config.skeleton_hidden, config.skeleton_points])
         self.radius_scale = None
+        self.scan_neighbours = config.skeleton_radius_scan_neighbours
         if config.skeleton_radius_head:
-            self.radius_scale = mlp([config.global_dim + config.encoder_dim + 4, *config.skeleton_hidden, 1])
+            features = config.global_dim + config.encoder_dim + 4 + self.scan_neighbours
+            self.radius_scale = mlp([features, *config.skeleton_hidden, 1])
             # Zero at the start, so the head begins as the published radius.
             nn.init.zeros_(self.radius_scale[-1].weight)
             nn.init.zeros_(self.radius_scale[-1].bias)
 
-    def forward(self, global_feature, q, xyz):
-        """(B, G), q (B, Q, D), xyz (B, Q, 3) -> skeleton (B, K, 3), radii (B, K), weights (B, Q, K), base radii (B, K)."""
+    def forward(self, global_feature, q, xyz, partial=None):
+        """(B, G), q (B, Q, D), xyz (B, Q, 3), partial (B, N, 3) -> skeleton (B, K, 3), radii (B, K), weights (B, Q, K), base radii (B, K).
+
+        partial, the input scan, is read only with config.skeleton_radius_scan_neighbours.
+        """
         expanded = global_feature.unsqueeze(1).expand(-1, q.shape[1], -1)
         weights = self.net(torch.cat([expanded, q, xyz], dim=-1)).softmax(dim=1)
         skeleton = weights.transpose(1, 2) @ xyz
@@ -594,15 +616,18 @@ class SkeletonHead(nn.Module):
         if self.radius_scale is None:
             return skeleton, base, weights, base
         fixed = base.detach()
-        radii = fixed * self._radius_factor(global_feature, q, skeleton.detach(), weights.detach(), fixed)
+        radii = fixed * self._radius_factor(global_feature, q, skeleton.detach(), weights.detach(), fixed, partial)
         return skeleton, radii, weights, base
 
-    def _radius_factor(self, global_feature, q, skeleton, weights, base):
+    def _radius_factor(self, global_feature, q, skeleton, weights, base, partial):
         """exp(c) (B, K) of each skeleton point, from its pooled feature (B, K, D), the global one, its place and radius."""
         pooled = weights.transpose(1, 2) @ q
         expanded = global_feature.unsqueeze(1).expand(-1, skeleton.shape[1], -1)
         log_base = base.clamp_min(1e-6).log().unsqueeze(-1)
-        log_scale = self.radius_scale(torch.cat([expanded, pooled, skeleton, log_base], dim=-1)).squeeze(-1)
+        features = [expanded, pooled, skeleton, log_base]
+        if self.scan_neighbours:
+            features.append(scan_log_distances(skeleton, partial.detach(), self.scan_neighbours))
+        log_scale = self.radius_scale(torch.cat(features, dim=-1)).squeeze(-1)
         return torch.exp(log_scale.clamp(-self.RADIUS_SCALE_LOG_LIMIT, self.RADIUS_SCALE_LOG_LIMIT))
 
 
@@ -698,7 +723,7 @@ class BranchCompletionModel(nn.Module):
         points = self.dense_head(q, query_xyz, normal=c.queries)
         out = {"coarse": coarse}
         if c.skeleton:
-            out.update(self._skeleton(global_feature, coarse, scores, memory, proxy_xyz))
+            out.update(self._skeleton(global_feature, coarse, scores, memory, proxy_xyz, partial))
         if c.dense_outside_skeleton and push_out_of_tube:
             flat = ops.push_out_of_tube(points.flatten(1, 2), out["skeleton"], out["skeleton_radii"])
             points = flat.reshape(points.shape)
@@ -713,11 +738,11 @@ class BranchCompletionModel(nn.Module):
             out["denoise_target"] = denoising[1]
         return out
 
-    def _skeleton(self, global_feature, coarse, scores, memory, memory_xyz) -> dict[str, torch.Tensor]:
+    def _skeleton(self, global_feature, coarse, scores, memory, memory_xyz, partial) -> dict[str, torch.Tensor]:
         """Skeleton branch: queries -> decoder -> Point2Skeleton head."""
         queries = self.skeleton_query_generator(global_feature, coarse) * scores
         q = self.skeleton_decoder(queries, coarse, memory, memory_xyz)
-        skeleton, radii, weights, base = self.skeleton_head(global_feature, q, coarse)
+        skeleton, radii, weights, base = self.skeleton_head(global_feature, q, coarse, partial)
         out = {"skeleton": skeleton, "skeleton_radii": radii, "skeleton_weights": weights}
         if self.training and self.config.skeleton_radius_head:
             out["skeleton_base_radii"] = base

@@ -100,14 +100,16 @@ def test_parity_small(tmp_path):
     assert matched < PARITY, (plain, matched)
 
 
-def _tiny_with(tmp_path: Path, option: str) -> Path:
-    """A tiny config file with one boolean model option switched on."""
+def _tiny_with(tmp_path: Path, option: str, **more) -> Path:
+    """A tiny config file with one boolean model option switched on (and any more model options set)."""
     from training.config import load_config, resolve_config_path
 
     tiny = resolve_config_path("tiny").read_text()
     config = tmp_path / f"tiny_{option}.toml"
-    config.write_text(tiny.replace("[model]\n", f"[model]\n{option} = true\n", 1))
-    assert getattr(load_config(config).model, option)
+    lines = "".join(f"{name} = {str(value).lower()}\n" for name, value in {option: True, **more}.items())
+    config.write_text(tiny.replace("[model]\n", f"[model]\n{lines}", 1))
+    model = load_config(config).model
+    assert getattr(model, option) and all(getattr(model, name) == value for name, value in more.items())
     return config
 
 
@@ -118,8 +120,10 @@ def test_parity_with_a_model_option(tmp_path, option):
     assert matched < PARITY, (plain, matched)
 
 
-def test_parity_with_a_skeleton_radius_head_that_has_learned(tmp_path):
-    checkpoint, path = export_random_model(tmp_path, str(_tiny_with(tmp_path, "skeleton_radius_head")))
+@pytest.mark.parametrize("scan_neighbours", [0, 8])
+def test_parity_with_a_skeleton_radius_head_that_has_learned(tmp_path, scan_neighbours):
+    config = _tiny_with(tmp_path, "skeleton_radius_head", skeleton_radius_scan_neighbours=scan_neighbours)
+    checkpoint, path = export_random_model(tmp_path, str(config))
     state = torch.load(checkpoint, weights_only=True)
     head = sorted(k for k in state["model"] if k.startswith("skeleton_head.radius_scale.") and k.endswith(".weight"))
     last = state["model"][max(head, key=lambda k: int(k.split(".")[2]))]

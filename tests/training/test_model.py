@@ -15,6 +15,7 @@ from training.model import (  # noqa: E402
     ModelConfig,
     PointDiscriminator,
     count_parameters,
+    scan_log_distances,
 )
 
 TINY = ModelConfig.tiny()
@@ -265,17 +266,19 @@ def test_dense_outside_skeleton_trains_the_skeleton_from_the_dense_points():
         assert all(g is not None and g.abs().sum() > 0 for g in grads) == flag
 
 
-def _with_radius_head(seed: int = 0) -> tuple[BranchCompletionModel, BranchCompletionModel]:
+def _with_radius_head(seed: int = 0, scan_neighbours: int = 0) -> tuple[BranchCompletionModel, BranchCompletionModel]:
     """(tiny model with the radius head, the same weights without it), both in eval mode."""
     plain = _model(TINY, seed).eval()
-    headed = _model(ModelConfig.tiny(skeleton_radius_head=True), seed).eval()
+    headed = _model(ModelConfig.tiny(skeleton_radius_head=True, skeleton_radius_scan_neighbours=scan_neighbours),
+                    seed).eval()
     missing = headed.load_state_dict(plain.state_dict(), strict=False).missing_keys
     assert missing and all(k.startswith("skeleton_head.radius_scale.") for k in missing)
     return headed, plain
 
 
-def test_skeleton_radius_head_starts_as_the_published_radii_and_cannot_overflow():
-    headed, plain = _with_radius_head()
+@pytest.mark.parametrize("scan_neighbours", [0, 8])
+def test_skeleton_radius_head_starts_as_the_published_radii_and_cannot_overflow(scan_neighbours):
+    headed, plain = _with_radius_head(scan_neighbours=scan_neighbours)
     partial = _cloud(2, TINY.input_points)
     with torch.no_grad():
         base, out = plain(partial), headed(partial)
@@ -289,6 +292,30 @@ def test_skeleton_radius_head_starts_as_the_published_radii_and_cannot_overflow(
             factor = np.exp(np.clip(log_scale, -limit, limit))
             torch.testing.assert_close(scaled["skeleton_radii"], base["skeleton_radii"] * factor)
             torch.testing.assert_close(scaled["skeleton"], base["skeleton"])
+
+
+def test_scan_log_distances_match_brute_force():
+    centres, scan = _cloud(2, 7, seed=1), _cloud(2, 50, seed=2)
+    got = scan_log_distances(centres, scan, 5).numpy()
+    c, p = centres.double().numpy(), scan.double().numpy()
+    distances = np.sqrt(((c[:, :, None] - p[:, None]) ** 2).sum(-1))
+    np.testing.assert_allclose(got, np.log(np.sort(distances, axis=-1)[..., :5]), atol=1e-4)
+    on_a_scan_point = scan_log_distances(scan[:, :1], scan, 1)
+    assert torch.isfinite(on_a_scan_point).all()  # a centre on a scan point: log of the clamp, not -inf
+
+
+def test_skeleton_radius_head_sees_the_scan_only_with_scan_neighbours():
+    partial = _cloud(2, TINY.input_points)
+    moved = partial.clone()
+    moved[:, :, :2] *= 1.5  # the scanned surface 1.5x further from the branch axis
+    for scan_neighbours in (0, 8):
+        headed, _ = _with_radius_head(scan_neighbours=scan_neighbours)
+        head = headed.skeleton_head
+        with torch.no_grad():
+            head.radius_scale[-1].weight.normal_(0.0, 0.5, generator=torch.Generator().manual_seed(0))
+            global_feature, q, xyz = torch.randn(2, TINY.global_dim), torch.randn(2, 24, TINY.encoder_dim), partial[:, :24]
+            radii = [head(global_feature, q, xyz, scan)[1] for scan in (partial, moved)]
+        assert torch.equal(radii[0], radii[1]) == (scan_neighbours == 0)
 
 
 def test_radius_loss_trains_the_radius_head_not_where_the_skeleton_points_sit():
@@ -311,6 +338,10 @@ def test_config_validation_and_round_trip():
     for option in ("dense_outside_skeleton", "skeleton_radius_head"):
         with pytest.raises(ValueError, match=f"{option} needs the skeleton"):
             ModelConfig.tiny(skeleton=False, **{option: True})
+    with pytest.raises(ValueError, match="scan_neighbours needs the radius head"):
+        ModelConfig.tiny(skeleton_radius_scan_neighbours=8)
+    with pytest.raises(ValueError, match="must be in 0..input_points"):
+        ModelConfig.tiny(skeleton_radius_head=True, skeleton_radius_scan_neighbours=-1)
     paper = ModelConfig.paper()
     assert paper.dense_per_query == 32
     as_json_like = {k: list(v) if isinstance(v, tuple) else v for k, v in paper.to_dict().items()}
