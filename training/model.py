@@ -94,7 +94,7 @@ class ModelConfig:
     # 0: the radius head sees its skeleton point's pooled feature, place and published radius. k > 0: also
     # the log distances to the k nearest input (scan) points, nearest first: where the branch was scanned,
     # the one direct sight of its surface (the coarse points behind the published radius are generated).
-    # Needs skeleton_radius_head.
+    # Needs skeleton_radius_head. Measured (docs/training.md, run 33): the same diameters, radii further off.
     skeleton_radius_scan_neighbours: int = 0
     skeleton: bool = True
     denoise_queries: int = 64
@@ -572,7 +572,7 @@ class DenseHead(nn.Module):
 
 
 def scan_log_distances(centres: torch.Tensor, scan: torch.Tensor, k: int) -> torch.Tensor:
-    """(B, K, 3) centres, (B, N, 3) scan -> (B, K, k) log of each centre's distances to its k nearest scan points, nearest first."""
+    """(B, K, 3) centres, (B, N, 3) scan -> (B, K, k) log distances to the k nearest scan points, nearest first."""
     square, _ = ops.knn(centres, scan, k)
     return 0.5 * square.clamp_min(1e-12).log()
 
@@ -604,9 +604,9 @@ class SkeletonHead(nn.Module):
             nn.init.zeros_(self.radius_scale[-1].bias)
 
     def forward(self, global_feature, q, xyz, partial=None):
-        """(B, G), q (B, Q, D), xyz (B, Q, 3), partial (B, N, 3) -> skeleton (B, K, 3), radii (B, K), weights (B, Q, K), base radii (B, K).
+        """(B, G), q (B, Q, D), xyz (B, Q, 3) -> skeleton (B, K, 3), radii (B, K), weights (B, Q, K), base radii (B, K).
 
-        partial, the input scan, is read only with config.skeleton_radius_scan_neighbours.
+        partial (B, N, 3), the input scan, is read only with config.skeleton_radius_scan_neighbours.
         """
         expanded = global_feature.unsqueeze(1).expand(-1, q.shape[1], -1)
         weights = self.net(torch.cat([expanded, q, xyz], dim=-1)).softmax(dim=1)
@@ -616,7 +616,8 @@ class SkeletonHead(nn.Module):
         if self.radius_scale is None:
             return skeleton, base, weights, base
         fixed = base.detach()
-        radii = fixed * self._radius_factor(global_feature, q, skeleton.detach(), weights.detach(), fixed, partial)
+        factor = self._radius_factor(global_feature, q, skeleton.detach(), weights.detach(), fixed, partial)
+        radii = fixed * factor
         return skeleton, radii, weights, base
 
     def _radius_factor(self, global_feature, q, skeleton, weights, base, partial):

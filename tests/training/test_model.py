@@ -313,7 +313,8 @@ def test_skeleton_radius_head_sees_the_scan_only_with_scan_neighbours():
         head = headed.skeleton_head
         with torch.no_grad():
             head.radius_scale[-1].weight.normal_(0.0, 0.5, generator=torch.Generator().manual_seed(0))
-            global_feature, q, xyz = torch.randn(2, TINY.global_dim), torch.randn(2, 24, TINY.encoder_dim), partial[:, :24]
+            global_feature, q = torch.randn(2, TINY.global_dim), torch.randn(2, 24, TINY.encoder_dim)
+            xyz = partial[:, :24]
             radii = [head(global_feature, q, xyz, scan)[1] for scan in (partial, moved)]
         assert torch.equal(radii[0], radii[1]) == (scan_neighbours == 0)
 
