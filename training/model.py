@@ -603,7 +603,7 @@ class SkeletonHead(nn.Module):
             nn.init.zeros_(self.radius_scale[-1].weight)
             nn.init.zeros_(self.radius_scale[-1].bias)
 
-    def forward(self, global_feature, q, xyz, partial=None):
+    def forward(self, global_feature, q, xyz, partial):
         """(B, G), q (B, Q, D), xyz (B, Q, 3) -> skeleton (B, K, 3), radii (B, K), weights (B, Q, K), base radii (B, K).
 
         partial (B, N, 3), the input scan, is read only with config.skeleton_radius_scan_neighbours.
