@@ -83,6 +83,11 @@ class ModelConfig:
     # trains the skeleton's radii. Measured (docs/training.md, runs 26-29): it removes the thick branches'
     # thin bias, not the diameter error, which becomes the radii's. Needs skeleton.
     dense_outside_skeleton: bool = False
+    # False: the push is differentiable in the skeleton, so the dense chamfer also trains the centres and
+    # radii it pushes onto; it can only pull a tube that is too wide inwards (a tube too narrow pushes
+    # nothing), a one-sided pull on the radii. True: the push sees them detached, and only the skeleton
+    # losses train them. Needs dense_outside_skeleton.
+    dense_outside_skeleton_detached: bool = False
     skeleton_points: int = 100
     skeleton_hidden: tuple[int, int] = (512, 256)
     # False: the published radii, each the weighted mean distance of the coarse points from the skeleton,
@@ -127,6 +132,8 @@ class ModelConfig:
         for option in ("dense_outside_skeleton", "skeleton_radius_head"):
             if getattr(self, option) and not self.skeleton:
                 problems.append(f"{option} needs the skeleton branch (skeleton = true)")
+        if self.dense_outside_skeleton_detached and not self.dense_outside_skeleton:
+            problems.append("dense_outside_skeleton_detached needs the push (dense_outside_skeleton = true)")
         if self.skeleton_radius_scan_neighbours and not self.skeleton_radius_head:
             problems.append("skeleton_radius_scan_neighbours needs the radius head (skeleton_radius_head = true)")
         if not 0 <= self.skeleton_radius_scan_neighbours <= self.input_points:
@@ -726,7 +733,10 @@ class BranchCompletionModel(nn.Module):
         if c.skeleton:
             out.update(self._skeleton(global_feature, coarse, scores, memory, proxy_xyz, partial))
         if c.dense_outside_skeleton and push_out_of_tube:
-            flat = ops.push_out_of_tube(points.flatten(1, 2), out["skeleton"], out["skeleton_radii"])
+            centres, radii = out["skeleton"], out["skeleton_radii"]
+            if c.dense_outside_skeleton_detached:
+                centres, radii = centres.detach(), radii.detach()
+            flat = ops.push_out_of_tube(points.flatten(1, 2), centres, radii)
             points = flat.reshape(points.shape)
 
         dense = points[:, : c.queries].reshape(partial.shape[0], -1, 3)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -258,12 +259,20 @@ def test_dense_outside_skeleton_skipped_for_a_step_is_the_published_head():
     assert (pushed["dense"] - plain["dense"]).abs().amax() > 0.01
 
 
-def test_dense_outside_skeleton_trains_the_skeleton_from_the_dense_points():
-    for flag in (False, True):
-        model = _on_the_cloud_axis(_model(ModelConfig.tiny(dense_outside_skeleton=flag))).train()
-        model(_cloud(2, model.config.input_points))["dense"].square().sum().backward()
-        grads = [p.grad for p in model.skeleton_head.parameters()]
-        assert all(g is not None and g.abs().sum() > 0 for g in grads) == flag
+@pytest.mark.parametrize("push, detached", [(False, False), (True, False), (True, True)])
+def test_dense_outside_skeleton_trains_the_skeleton_from_the_dense_points_unless_detached(push, detached):
+    config = ModelConfig.tiny(dense_outside_skeleton=push, dense_outside_skeleton_detached=detached)
+    model = _on_the_cloud_axis(_model(config)).train()
+    torch.manual_seed(3)  # the same denoising jitter in both models below
+    dense = model(_cloud(2, config.input_points))["dense"]
+    dense.square().sum().backward()
+    grads = [p.grad for p in model.skeleton_head.parameters()]
+    assert all(g is not None and g.abs().sum() > 0 for g in grads) == (push and not detached)
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.dense_head.parameters())
+    if detached:  # the same points as the differentiable push: only the gradient changes
+        pushed = _on_the_cloud_axis(_model(replace(config, dense_outside_skeleton_detached=False))).train()
+        torch.manual_seed(3)
+        torch.testing.assert_close(dense, pushed(_cloud(2, config.input_points))["dense"])
 
 
 def _with_radius_head(seed: int = 0, scan_neighbours: int = 0) -> tuple[BranchCompletionModel, BranchCompletionModel]:
@@ -339,6 +348,8 @@ def test_config_validation_and_round_trip():
     for option in ("dense_outside_skeleton", "skeleton_radius_head"):
         with pytest.raises(ValueError, match=f"{option} needs the skeleton"):
             ModelConfig.tiny(skeleton=False, **{option: True})
+    with pytest.raises(ValueError, match="detached needs the push"):
+        ModelConfig.tiny(dense_outside_skeleton_detached=True)
     with pytest.raises(ValueError, match="scan_neighbours needs the radius head"):
         ModelConfig.tiny(skeleton_radius_scan_neighbours=8)
     with pytest.raises(ValueError, match="must be in 0..input_points"):
