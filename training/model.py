@@ -41,6 +41,7 @@ from torch.nn import functional as F
 from training import ops
 
 Tuple3 = tuple[int, int, int]
+PUSH_GRADIENTS = ("full", "detached", "straight_through")  # ModelConfig.dense_outside_skeleton_gradient
 
 
 @dataclass(frozen=True)
@@ -83,11 +84,13 @@ class ModelConfig:
     # trains the skeleton's radii. Measured (docs/training.md, runs 26-29): it removes the thick branches'
     # thin bias, not the diameter error, which becomes the radii's. Needs skeleton.
     dense_outside_skeleton: bool = False
-    # False: the push is differentiable in the skeleton, so the dense chamfer also trains the centres and
-    # radii it pushes onto; it can only pull a tube that is too wide inwards (a tube too narrow pushes
-    # nothing), a one-sided pull on the radii. True: the push sees them detached, and only the skeleton
-    # losses train them. Needs dense_outside_skeleton.
-    dense_outside_skeleton_detached: bool = False
+    # How the dense chamfer's gradient passes the push. "full": the push is differentiable in the points,
+    # centres and radii, so the chamfer also trains the skeleton it pushes onto, and one-sidedly: a tube
+    # too wide is pulled in, a tube too narrow pushes nothing. "detached": centres and radii are detached,
+    # so only the skeleton losses train them. "straight_through": forward the push, backward the identity
+    # in the points: a point pushed onto a tube too narrow is still pulled out through it (under "full"
+    # and "detached" a point inside the tube has no radial gradient and stays there). Needs the push.
+    dense_outside_skeleton_gradient: str = "full"
     skeleton_points: int = 100
     skeleton_hidden: tuple[int, int] = (512, 256)
     # False: the published radii, each the weighted mean distance of the coarse points from the skeleton,
@@ -132,8 +135,11 @@ class ModelConfig:
         for option in ("dense_outside_skeleton", "skeleton_radius_head"):
             if getattr(self, option) and not self.skeleton:
                 problems.append(f"{option} needs the skeleton branch (skeleton = true)")
-        if self.dense_outside_skeleton_detached and not self.dense_outside_skeleton:
-            problems.append("dense_outside_skeleton_detached needs the push (dense_outside_skeleton = true)")
+        if self.dense_outside_skeleton_gradient not in PUSH_GRADIENTS:
+            problems.append(f"dense_outside_skeleton_gradient {self.dense_outside_skeleton_gradient!r} is not one "
+                            f"of {', '.join(PUSH_GRADIENTS)}")
+        elif self.dense_outside_skeleton_gradient != "full" and not self.dense_outside_skeleton:
+            problems.append("dense_outside_skeleton_gradient needs the push (dense_outside_skeleton = true)")
         if self.skeleton_radius_scan_neighbours and not self.skeleton_radius_head:
             problems.append("skeleton_radius_scan_neighbours needs the radius head (skeleton_radius_head = true)")
         if not 0 <= self.skeleton_radius_scan_neighbours <= self.input_points:
@@ -733,11 +739,7 @@ class BranchCompletionModel(nn.Module):
         if c.skeleton:
             out.update(self._skeleton(global_feature, coarse, scores, memory, proxy_xyz, partial))
         if c.dense_outside_skeleton and push_out_of_tube:
-            centres, radii = out["skeleton"], out["skeleton_radii"]
-            if c.dense_outside_skeleton_detached:
-                centres, radii = centres.detach(), radii.detach()
-            flat = ops.push_out_of_tube(points.flatten(1, 2), centres, radii)
-            points = flat.reshape(points.shape)
+            points = self._pushed_out_of_tube(points, out["skeleton"], out["skeleton_radii"])
 
         dense = points[:, : c.queries].reshape(partial.shape[0], -1, 3)
         if c.dense_keeps_input:
@@ -748,6 +750,16 @@ class BranchCompletionModel(nn.Module):
             out["denoise_pred"] = points[:, c.queries:].reshape(partial.shape[0], -1, 3)
             out["denoise_target"] = denoising[1]
         return out
+
+    def _pushed_out_of_tube(self, points, centres, radii):
+        """(B, Q, P, 3) dense points -> the same, pushed out of the skeleton tube, with the configured gradient."""
+        mode = self.config.dense_outside_skeleton_gradient
+        if mode != "full":
+            centres, radii = centres.detach(), radii.detach()
+        pushed = ops.push_out_of_tube(points.flatten(1, 2), centres, radii).reshape(points.shape)
+        if mode == "straight_through":
+            return points + (pushed - points).detach()
+        return pushed
 
     def _skeleton(self, global_feature, coarse, scores, memory, memory_xyz, partial) -> dict[str, torch.Tensor]:
         """Skeleton branch: queries -> decoder -> Point2Skeleton head."""

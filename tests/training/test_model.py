@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import time
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -259,20 +258,33 @@ def test_dense_outside_skeleton_skipped_for_a_step_is_the_published_head():
     assert (pushed["dense"] - plain["dense"]).abs().amax() > 0.01
 
 
-@pytest.mark.parametrize("push, detached", [(False, False), (True, False), (True, True)])
-def test_dense_outside_skeleton_trains_the_skeleton_from_the_dense_points_unless_detached(push, detached):
-    config = ModelConfig.tiny(dense_outside_skeleton=push, dense_outside_skeleton_detached=detached)
-    model = _on_the_cloud_axis(_model(config)).train()
-    torch.manual_seed(3)  # the same denoising jitter in both models below
-    dense = model(_cloud(2, config.input_points))["dense"]
-    dense.square().sum().backward()
-    grads = [p.grad for p in model.skeleton_head.parameters()]
-    assert all(g is not None and g.abs().sum() > 0 for g in grads) == (push and not detached)
-    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.dense_head.parameters())
-    if detached:  # the same points as the differentiable push: only the gradient changes
-        pushed = _on_the_cloud_axis(_model(replace(config, dense_outside_skeleton_detached=False))).train()
-        torch.manual_seed(3)
-        torch.testing.assert_close(dense, pushed(_cloud(2, config.input_points))["dense"])
+def _dense_and_head_gradients(gradient: str | None) -> tuple[torch.Tensor, list[torch.Tensor], list]:
+    """(dense, dense head grads, skeleton head grads) of a linear loss on the dense points; gradient None: no push."""
+    push = {} if gradient is None else {"dense_outside_skeleton": True, "dense_outside_skeleton_gradient": gradient}
+    model = _on_the_cloud_axis(_model(ModelConfig.tiny(**push))).train()
+    torch.manual_seed(3)  # the same denoising jitter for every model
+    dense = model(_cloud(2, TINY.input_points))["dense"]
+    weights = torch.randn(dense.shape, generator=torch.Generator().manual_seed(4))
+    (dense * weights).sum().backward()  # its gradient is the same at every place a point may be pushed to
+    return (dense.detach(), [p.grad.clone() for p in model.dense_head.parameters()],
+            [p.grad for p in model.skeleton_head.parameters()])
+
+
+def test_dense_outside_skeleton_gradient_modes():
+    plain_dense, plain_grads, plain_skeleton_grads = _dense_and_head_gradients(None)
+    assert all(g is None or g.abs().sum() == 0 for g in plain_skeleton_grads)
+    full_dense, full_grads, full_skeleton_grads = _dense_and_head_gradients("full")
+    assert all(g is not None and g.abs().sum() > 0 for g in full_skeleton_grads)  # the chamfer trains the radii
+    for mode in ("detached", "straight_through"):
+        dense, grads, skeleton_grads = _dense_and_head_gradients(mode)
+        torch.testing.assert_close(dense, full_dense)  # the same points: only the gradient differs
+        assert all(g is None or g.abs().sum() == 0 for g in skeleton_grads)
+        assert all(g.abs().sum() > 0 for g in grads)
+        # Straight through, the dense head is trained as if nothing were pushed; detached, a point inside
+        # the tube loses its radial gradient, as under "full".
+        same_as_plain = all(torch.allclose(g, p, atol=1e-6) for g, p in zip(grads, plain_grads))
+        assert same_as_plain == (mode == "straight_through")
+    assert (full_dense - plain_dense).abs().amax() > 0.01
 
 
 def _with_radius_head(seed: int = 0, scan_neighbours: int = 0) -> tuple[BranchCompletionModel, BranchCompletionModel]:
@@ -348,8 +360,10 @@ def test_config_validation_and_round_trip():
     for option in ("dense_outside_skeleton", "skeleton_radius_head"):
         with pytest.raises(ValueError, match=f"{option} needs the skeleton"):
             ModelConfig.tiny(skeleton=False, **{option: True})
-    with pytest.raises(ValueError, match="detached needs the push"):
-        ModelConfig.tiny(dense_outside_skeleton_detached=True)
+    with pytest.raises(ValueError, match="gradient needs the push"):
+        ModelConfig.tiny(dense_outside_skeleton_gradient="detached")
+    with pytest.raises(ValueError, match="'sideways' is not one of full, detached, straight_through"):
+        ModelConfig.tiny(dense_outside_skeleton=True, dense_outside_skeleton_gradient="sideways")
     with pytest.raises(ValueError, match="scan_neighbours needs the radius head"):
         ModelConfig.tiny(skeleton_radius_scan_neighbours=8)
     with pytest.raises(ValueError, match="must be in 0..input_points"):
