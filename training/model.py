@@ -90,6 +90,8 @@ class ModelConfig:
     # so only the skeleton losses train them. "straight_through": forward the push, backward the identity
     # in the points: a point pushed onto a tube too narrow is still pulled out through it (under "full"
     # and "detached" a point inside the tube has no radial gradient and stays there). Needs the push.
+    # Measured (docs/training.md, runs 34-36): detached, better radii and worse diameters; straight
+    # through, the closest diameters yet (1.08x the scan's error) and worse angles.
     dense_outside_skeleton_gradient: str = "full"
     skeleton_points: int = 100
     skeleton_hidden: tuple[int, int] = (512, 256)
