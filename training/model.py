@@ -85,13 +85,14 @@ class ModelConfig:
     # thin bias, not the diameter error, which becomes the radii's. Needs skeleton.
     dense_outside_skeleton: bool = False
     # How the dense chamfer's gradient passes the push. "full": the push is differentiable in the points,
-    # centres and radii, so the chamfer also trains the skeleton it pushes onto, and one-sidedly: a tube
-    # too wide is pulled in, a tube too narrow pushes nothing. "detached": centres and radii are detached,
-    # so only the skeleton losses train them. "straight_through": forward the push, backward the identity
-    # in the points: a point pushed onto a tube too narrow is still pulled out through it (under "full"
-    # and "detached" a point inside the tube has no radial gradient and stays there). Needs the push.
+    # centres and radii, so the chamfer also trains the skeleton it pushes onto, lopsidedly: a tube too
+    # wide is pulled in through every point it holds, one too narrow out through the few that fall
+    # inside it. "detached": centres and radii are detached, so only the skeleton losses train them.
+    # "straight_through": forward the push, backward the identity in the points: a point pushed onto a
+    # tube too narrow is still pulled out through it (under "full" and "detached" a point inside the
+    # tube has no radial gradient and stays there). Needs the push.
     # Measured (docs/training.md, runs 34-36): detached, better radii and worse diameters; straight
-    # through, the closest diameters yet (1.08x the scan's error) and worse angles.
+    # through, the closest diameters on unseen trees (1.08x the scan's error) and worse angles.
     dense_outside_skeleton_gradient: str = "full"
     skeleton_points: int = 100
     skeleton_hidden: tuple[int, int] = (512, 256)
