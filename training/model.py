@@ -81,8 +81,9 @@ class ModelConfig:
     # False: the published heads, the dense points independent of the skeleton. True: every generated dense
     # point that lies inside the model's own skeleton tube moves out onto its surface
     # (ops.push_out_of_tube), so the completion cannot fill a branch, and the chamfer on the dense points
-    # trains the skeleton's radii. Measured (docs/training.md, runs 26-29): it removes the thick branches'
-    # thin bias, not the diameter error, which becomes the radii's. Needs skeleton.
+    # trains the skeleton's radii (as dense_outside_skeleton_gradient allows). Measured (docs/training.md,
+    # runs 26-29): it removes the thick branches' thin bias, not the diameter error, which becomes the
+    # radii's. Needs skeleton.
     dense_outside_skeleton: bool = False
     # How the dense chamfer's gradient passes the push. "full": the push is differentiable in the points,
     # centres and radii, so the chamfer also trains the skeleton it pushes onto, lopsidedly: a tube too

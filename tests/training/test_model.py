@@ -273,7 +273,7 @@ def _dense_and_head_gradients(gradient: str | None) -> tuple[torch.Tensor, list[
 def test_dense_outside_skeleton_gradient_modes():
     plain_dense, plain_grads, plain_skeleton_grads = _dense_and_head_gradients(None)
     assert all(g is None or g.abs().sum() == 0 for g in plain_skeleton_grads)
-    full_dense, full_grads, full_skeleton_grads = _dense_and_head_gradients("full")
+    full_dense, _, full_skeleton_grads = _dense_and_head_gradients("full")
     assert all(g is not None and g.abs().sum() > 0 for g in full_skeleton_grads)  # the chamfer trains the radii
     for mode in ("detached", "straight_through"):
         dense, grads, skeleton_grads = _dense_and_head_gradients(mode)
