@@ -41,7 +41,7 @@ from torch.nn import functional as F
 from training import ops
 
 Tuple3 = tuple[int, int, int]
-PUSH_GRADIENTS = ("full", "detached", "straight_through")  # ModelConfig.dense_outside_skeleton_gradient
+PUSH_GRADIENTS = ("full", "detached", "straight_through", "straight_through_with_tube")  # ModelConfig.dense_outside_skeleton_gradient
 
 
 @dataclass(frozen=True)
@@ -91,7 +91,9 @@ class ModelConfig:
     # inside it. "detached": centres and radii are detached, so only the skeleton losses train them.
     # "straight_through": forward the push, backward the identity in the points: a point pushed onto a
     # tube too narrow is still pulled out through it (under "full" and "detached" a point inside the
-    # tube has no radial gradient and stays there). Needs the push.
+    # tube has no radial gradient and stays there). "straight_through_with_tube": the points straight
+    # through, and the centres and radii get the gradient "full" gives them, so the chamfer still trains
+    # the tube it pushes onto. Needs the push.
     # Measured (docs/training.md, runs 34-36): detached, better radii and worse diameters; straight
     # through, the closest diameters on unseen trees (1.08x the scan's error) and worse angles.
     dense_outside_skeleton_gradient: str = "full"
@@ -758,12 +760,21 @@ class BranchCompletionModel(nn.Module):
     def _pushed_out_of_tube(self, points, centres, radii):
         """(B, Q, P, 3) dense points -> the same, pushed out of the skeleton tube, with the configured gradient."""
         mode = self.config.dense_outside_skeleton_gradient
+        if mode == "straight_through_with_tube":
+            # The push of points held fixed carries the tube's gradient, the identity the points'.
+            held = points.detach()
+            return points + (self._pushed(held, centres, radii) - held)
         if mode != "full":
             centres, radii = centres.detach(), radii.detach()
-        pushed = ops.push_out_of_tube(points.flatten(1, 2), centres, radii).reshape(points.shape)
+        pushed = self._pushed(points, centres, radii)
         if mode == "straight_through":
             return points + (pushed - points).detach()
         return pushed
+
+    @staticmethod
+    def _pushed(points, centres, radii):
+        """(B, Q, P, 3) dense points -> the same, pushed out of the (B, S, 3) centres' (B, S) radii tube."""
+        return ops.push_out_of_tube(points.flatten(1, 2), centres, radii).reshape(points.shape)
 
     def _skeleton(self, global_feature, coarse, scores, memory, memory_xyz, partial) -> dict[str, torch.Tensor]:
         """Skeleton branch: queries -> decoder -> Point2Skeleton head."""

@@ -275,15 +275,19 @@ def test_dense_outside_skeleton_gradient_modes():
     assert all(g is None or g.abs().sum() == 0 for g in plain_skeleton_grads)
     full_dense, _, full_skeleton_grads = _dense_and_head_gradients("full")
     assert all(g is not None and g.abs().sum() > 0 for g in full_skeleton_grads)  # the chamfer trains the radii
-    for mode in ("detached", "straight_through"):
+    for mode in ("detached", "straight_through", "straight_through_with_tube"):
         dense, grads, skeleton_grads = _dense_and_head_gradients(mode)
         torch.testing.assert_close(dense, full_dense)  # the same points: only the gradient differs
-        assert all(g is None or g.abs().sum() == 0 for g in skeleton_grads)
+        if mode == "straight_through_with_tube":  # the tube is trained as under "full"
+            for g, f in zip(skeleton_grads, full_skeleton_grads):
+                torch.testing.assert_close(g, f)
+        else:
+            assert all(g is None or g.abs().sum() == 0 for g in skeleton_grads)
         assert all(g.abs().sum() > 0 for g in grads)
         # Straight through, the dense head is trained as if nothing were pushed; detached, a point inside
         # the tube loses its radial gradient, as under "full".
         same_as_plain = all(torch.allclose(g, p, atol=1e-6) for g, p in zip(grads, plain_grads))
-        assert same_as_plain == (mode == "straight_through")
+        assert same_as_plain == mode.startswith("straight_through")
     assert (full_dense - plain_dense).abs().amax() > 0.01
 
 
@@ -362,7 +366,8 @@ def test_config_validation_and_round_trip():
             ModelConfig.tiny(skeleton=False, **{option: True})
     with pytest.raises(ValueError, match="gradient needs the push"):
         ModelConfig.tiny(dense_outside_skeleton_gradient="detached")
-    with pytest.raises(ValueError, match="'sideways' is not one of full, detached, straight_through"):
+    modes = "full, detached, straight_through, straight_through_with_tube"
+    with pytest.raises(ValueError, match=f"'sideways' is not one of {modes}"):
         ModelConfig.tiny(dense_outside_skeleton=True, dense_outside_skeleton_gradient="sideways")
     with pytest.raises(ValueError, match="scan_neighbours needs the radius head"):
         ModelConfig.tiny(skeleton_radius_scan_neighbours=8)
