@@ -41,7 +41,8 @@ from torch.nn import functional as F
 from training import ops
 
 Tuple3 = tuple[int, int, int]
-PUSH_GRADIENTS = ("full", "detached", "straight_through", "straight_through_with_tube")  # ModelConfig.dense_outside_skeleton_gradient
+# ModelConfig.dense_outside_skeleton_gradient
+PUSH_GRADIENTS = ("full", "detached", "straight_through", "straight_through_with_tube")
 
 
 @dataclass(frozen=True)
