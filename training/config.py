@@ -1,5 +1,6 @@
 """Training configuration: one TOML file per model size, read into dataclasses shared by train, evaluate and export.
 
+    extends = "small"         # optional: a built-in name or a path relative to this file, overridden key by key
     size = "tiny"             # informative
     variant = "joint-gsv"     # adapointr | joint-gs | joint-gsv
     [model]  sizes of training.model.ModelConfig
@@ -163,21 +164,47 @@ def resolve_config_path(name_or_path: str | Path) -> Path:
 def load_config(name_or_path: str | Path, variant: str | None = None) -> TrainingConfig:
     """Read a TOML config (or a built-in name) into a TrainingConfig; variant overrides the file's."""
     path = resolve_config_path(name_or_path)
+    return config_from_dict(read_config_document(path), str(path), variant)
+
+
+def read_config_document(path: Path, extended_by: tuple[Path, ...] = ()) -> dict:
+    """The parsed TOML at path with its `extends` chain resolved: each file's keys override its base's."""
     try:
         document = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"{path}: {error}") from None
-    return config_from_dict(document, str(path), variant)
+    base_name = document.pop("extends", None)
+    refuse_unknown_keys(document, str(path))
+    if base_name is None:
+        return document
+    if not isinstance(base_name, str):
+        raise ConfigError(f"{path}: extends must be a config name or path, got {base_name!r}")
+    relative = path.parent / base_name
+    try:
+        base_path = resolve_config_path(relative if relative.is_file() else base_name).resolve()
+    except ConfigError as error:
+        raise ConfigError(f"{path}: extends {error}") from None
+    chain = (*extended_by, path.resolve())
+    if base_path in chain:
+        raise ConfigError(f"{path}: extends {base_name!r}, which extends it back "
+                          f"({' -> '.join(p.name for p in (*chain, base_path))})")
+    return _overridden(read_config_document(base_path, chain), document)
+
+
+def _overridden(base: dict, overrides: dict) -> dict:
+    # One level deep: a section's keys override one by one, a list (a sizes tuple) is replaced whole.
+    merged = dict(base)
+    for key, value in overrides.items():
+        both_sections = isinstance(value, dict) and isinstance(base.get(key), dict)
+        merged[key] = {**base[key], **value} if both_sections else value
+    return merged
 
 
 def config_from_dict(document: dict, source: str, variant: str | None = None) -> TrainingConfig:
     """A TrainingConfig from the parsed TOML (or a checkpoint's to_dict); unknown keys are refused by name."""
     from training.model import ModelConfig
 
-    known = {"source", "size", "variant", "model", "train", "loss"}
-    unknown = sorted(set(document) - known)
-    if unknown:
-        raise ConfigError(f"{source}: unknown top-level key(s) {', '.join(unknown)}")
+    refuse_unknown_keys(document, source)
     chosen = variant or document.get("variant", "joint-gsv")
     if chosen not in VARIANTS:
         raise ConfigError(f"{source}: variant {chosen!r} is not one of {', '.join(VARIANTS)}")
@@ -205,11 +232,25 @@ def config_from_checkpoint(saved: dict, source: str = "checkpoint") -> TrainingC
     return config_from_dict(document, str(saved.get("source", source)))
 
 
-def _section(cls, values: dict, name: str, source: str):
-    names = {f.name for f in fields(cls)}
-    unknown = sorted(set(values) - names)
+def refuse_unknown_keys(document: dict, source: str):
+    """Raise ConfigError naming source and every key of the document (top level or a section) no setting has."""
+    from training.model import ModelConfig
+
+    sections = {"model": ModelConfig, "train": TrainSettings, "loss": LossSettings}
+    unknown = sorted(set(document) - {"source", "size", "variant", *sections})
     if unknown:
-        raise ConfigError(f"{source}: [{name}] has unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}")
+        raise ConfigError(f"{source}: unknown top-level key(s) {', '.join(unknown)}")
+    for name, cls in sections.items():
+        if not isinstance(document.get(name, {}), dict):
+            raise ConfigError(f"{source}: {name} must be a [{name}] table, got {document[name]!r}")
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(document.get(name, {})) - names)
+        if unknown:
+            raise ConfigError(f"{source}: [{name}] has unknown key(s) {', '.join(unknown)}; "
+                              f"known: {', '.join(sorted(names))}")
+
+
+def _section(cls, values: dict, name: str, source: str):
     converted = {k: tuple(_tuple(x) for x in v) if isinstance(v, list) else v for k, v in values.items()}
     try:
         return cls(**converted)

@@ -1,0 +1,66 @@
+"""Config files: a config that extends another overrides it key by key, and a bad chain is refused by name."""
+
+from __future__ import annotations
+
+import pytest
+
+pytest.importorskip("torch")
+
+from training.config import ConfigError, load_config  # noqa: E402
+
+
+def write(path, text: str):
+    path.write_text(text)
+    return path
+
+
+def test_an_extending_config_overrides_its_base_key_by_key(tmp_path):
+    write(tmp_path / "base.toml", 'size = "base"\n[model]\nencoder_dim = 96\nheads = 4\n'
+                                  "[train]\nepochs = 7\nlr = 3e-4\n[loss]\ngan = 0.5\n")
+    child = write(tmp_path / "child.toml", 'extends = "base.toml"\n[model]\nheads = 2\n'
+                                           "grouper_points = [64, 32]\n[train]\nepochs = 9\n")
+    config = load_config(child)
+    assert (config.model.encoder_dim, config.model.heads, config.model.grouper_points) == (96, 2, (64, 32))
+    assert (config.train.epochs, config.train.lr, config.loss.gan) == (9, 3e-4, 0.5)
+    assert config.size == "base" and config.source == str(child)
+
+
+def test_a_chain_of_extends_resolves_the_nearest_override_last(tmp_path):
+    write(tmp_path / "a.toml", "[train]\nepochs = 1\nlr = 1e-3\nbatch_size = 4\n")
+    write(tmp_path / "b.toml", 'extends = "a.toml"\n[train]\nepochs = 2\nlr = 2e-3\n')
+    config = load_config(write(tmp_path / "c.toml", 'extends = "b.toml"\n[train]\nepochs = 3\n'))
+    assert (config.train.epochs, config.train.lr, config.train.batch_size) == (3, 2e-3, 4)
+
+
+def test_a_built_in_name_can_be_extended_from_any_folder(tmp_path):
+    tiny = load_config("tiny")
+    config = load_config(write(tmp_path / "mine.toml", 'extends = "tiny"\n[train]\nseed = 5\n'))
+    assert config.model == tiny.model and config.loss == tiny.loss
+    assert config.train.seed == 5 and tiny.train.seed != 5
+    assert config.size == tiny.size == "tiny"
+
+
+def test_an_unknown_base_is_refused_naming_the_file(tmp_path):
+    child = write(tmp_path / "child.toml", 'extends = "no_such_base"\n')
+    with pytest.raises(ConfigError, match=r"child\.toml: extends no_such_base: no such config file \(built-in: .*small"):
+        load_config(child)
+
+
+def test_a_cycle_of_extends_is_refused_with_the_chain(tmp_path):
+    write(tmp_path / "a.toml", 'extends = "b.toml"\n')
+    write(tmp_path / "b.toml", 'extends = "a.toml"\n')
+    with pytest.raises(ConfigError, match=r"b\.toml: extends 'a\.toml', which extends it back \(a\.toml -> b\.toml -> a\.toml\)"):
+        load_config(tmp_path / "a.toml")
+
+
+def test_a_non_string_extends_and_a_bad_base_key_are_refused(tmp_path):
+    with pytest.raises(ConfigError, match=r"child\.toml: extends must be a config name or path, got 3"):
+        load_config(write(tmp_path / "child.toml", "extends = 3\n"))
+    write(tmp_path / "base.toml", "[train]\nepoch = 3\n")
+    with pytest.raises(ConfigError, match=r"base\.toml: \[train\] has unknown key\(s\) epoch;"):
+        load_config(write(tmp_path / "child.toml", 'extends = "base.toml"\n'))
+
+
+def test_a_section_that_is_not_a_table_is_refused_by_name(tmp_path):
+    with pytest.raises(ConfigError, match=r"odd\.toml: train must be a \[train\] table, got 3"):
+        load_config(write(tmp_path / "odd.toml", "train = 3\n"))
