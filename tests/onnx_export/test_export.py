@@ -102,12 +102,11 @@ def test_parity_small(tmp_path):
 
 def _tiny_with(tmp_path: Path, option: str, **more) -> Path:
     """A tiny config file with one boolean model option switched on (and any more model options set)."""
-    from training.config import load_config, resolve_config_path
+    from training.config import load_config
 
-    tiny = resolve_config_path("tiny").read_text()
     config = tmp_path / f"tiny_{option}.toml"
     lines = "".join(f"{name} = {str(value).lower()}\n" for name, value in {option: True, **more}.items())
-    config.write_text(tiny.replace("[model]\n", f"[model]\n{lines}", 1))
+    config.write_text(f'extends = "tiny"\n[model]\n{lines}')
     model = load_config(config).model
     assert getattr(model, option) and all(getattr(model, name) == value for name, value in more.items())
     return config
