@@ -64,3 +64,19 @@ def test_a_non_string_extends_and_a_bad_base_key_are_refused(tmp_path):
 def test_a_section_that_is_not_a_table_is_refused_by_name(tmp_path):
     with pytest.raises(ConfigError, match=r"odd\.toml: train must be a \[train\] table, got 3"):
         load_config(write(tmp_path / "odd.toml", "train = 3\n"))
+
+
+def test_small_push_is_small_with_the_radius_head_and_the_straight_through_push_only():
+    from dataclasses import asdict
+
+    small, push = load_config("small"), load_config("small_push")
+
+    def changed(a, b):
+        return {k: (asdict(a)[k], asdict(b)[k]) for k in asdict(a) if asdict(a)[k] != asdict(b)[k]}
+
+    assert changed(small.model, push.model) == {
+        "skeleton_radius_head": (False, True), "dense_outside_skeleton": (False, True),
+        "dense_outside_skeleton_gradient": ("full", "straight_through")}
+    assert changed(small.train, push.train) == {"dense_outside_skeleton_from_epoch": (0, 8)}
+    assert changed(small.loss, push.loss) == {"skeleton_radius": (0.0, 1.0)}
+    assert (push.size, push.variant) == ("small", "joint-gsv")
