@@ -151,7 +151,7 @@ def _plain(value):
 
 
 def resolve_config_path(name_or_path: str | Path) -> Path:
-    """A config file path, or a name of training/configs (tiny, small, paper)."""
+    """A config file path, or a name of training/configs (tiny, small, small_push, paper)."""
     path = Path(name_or_path)
     if path.suffix != ".toml" and not path.exists():
         path = CONFIG_FOLDER / f"{name_or_path}.toml"
