@@ -232,7 +232,7 @@ def config_from_checkpoint(saved: dict, source: str = "checkpoint") -> TrainingC
     return config_from_dict(document, str(saved.get("source", source)))
 
 
-def refuse_unknown_keys(document: dict, source: str):
+def refuse_unknown_keys(document: dict, source: str) -> None:
     """Raise ConfigError naming source and every key of the document (top level or a section) no setting has."""
     from training.model import ModelConfig
 

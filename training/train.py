@@ -479,7 +479,8 @@ def require_same_config(given: TrainingConfig, saved: dict, source: Path) -> Non
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m training.train", description=__doc__.split("\n")[0])
-    parser.add_argument("--config", required=True, help="a TOML file or a built-in name: tiny, small, small_push, paper")
+    parser.add_argument("--config", required=True,
+                        help="a TOML file or a built-in name: tiny, small, small_push, paper")
     parser.add_argument("--variant", help="override the config's variant: adapointr, joint-gs, joint-gsv")
     parser.add_argument("--data", type=Path, required=True, help="a dataset folder (headless/generate.py --views)")
     parser.add_argument("--out", type=Path, required=True, help="the run folder")

@@ -42,14 +42,16 @@ def test_a_built_in_name_can_be_extended_from_any_folder(tmp_path):
 
 def test_an_unknown_base_is_refused_naming_the_file(tmp_path):
     child = write(tmp_path / "child.toml", 'extends = "no_such_base"\n')
-    with pytest.raises(ConfigError, match=r"child\.toml: extends no_such_base: no such config file \(built-in: .*small"):
+    with pytest.raises(ConfigError, match=r"child\.toml: extends no_such_base: no such config file "
+                                          r"\(built-in: .*small"):
         load_config(child)
 
 
 def test_a_cycle_of_extends_is_refused_with_the_chain(tmp_path):
     write(tmp_path / "a.toml", 'extends = "b.toml"\n')
     write(tmp_path / "b.toml", 'extends = "a.toml"\n')
-    with pytest.raises(ConfigError, match=r"b\.toml: extends 'a\.toml', which extends it back \(a\.toml -> b\.toml -> a\.toml\)"):
+    with pytest.raises(ConfigError, match=r"b\.toml: extends 'a\.toml', which extends it back "
+                                          r"\(a\.toml -> b\.toml -> a\.toml\)"):
         load_config(tmp_path / "a.toml")
 
 
