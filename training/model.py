@@ -95,9 +95,9 @@ class ModelConfig:
     # tube has no radial gradient and stays there). "straight_through_with_tube": the points straight
     # through, and the centres and radii get the gradient "full" gives them, so the chamfer still trains
     # the tube it pushes onto. Needs the push.
-    # Measured (docs/training.md, runs 34-38): detached, better radii and worse diameters; straight
-    # through, the closest diameters on unseen trees at two seeds (1.08x, 1.05x the scan's error);
-    # straight through with the tube, thinner (1.42x).
+    # Measured (docs/training.md, runs 34-39): detached, better radii and worse diameters; straight
+    # through (training/configs/small_push.toml), the closest diameters on unseen trees, 1.05x-1.15x
+    # the scan's error over three seeds; straight through with the tube, thinner (1.42x).
     dense_outside_skeleton_gradient: str = "full"
     skeleton_points: int = 100
     skeleton_hidden: tuple[int, int] = (512, 256)
