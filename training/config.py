@@ -150,13 +150,18 @@ def _plain(value):
     return value
 
 
+def built_in_config_names() -> list[str]:
+    """The names --config accepts without a path: the files of training/configs, sorted."""
+    return sorted(p.stem for p in CONFIG_FOLDER.glob("*.toml"))
+
+
 def resolve_config_path(name_or_path: str | Path) -> Path:
-    """A config file path, or a name of training/configs (tiny, small, small_push, paper)."""
+    """A config file path, or the name of one of training/configs (built_in_config_names)."""
     path = Path(name_or_path)
     if path.suffix != ".toml" and not path.exists():
         path = CONFIG_FOLDER / f"{name_or_path}.toml"
     if not path.is_file():
-        known = ", ".join(sorted(p.stem for p in CONFIG_FOLDER.glob("*.toml")))
+        known = ", ".join(built_in_config_names())
         raise ConfigError(f"{name_or_path}: no such config file (built-in: {known})")
     return path
 

@@ -25,7 +25,8 @@ from torch import nn
 from torch.utils.data import DataLoader, DistributedSampler
 
 from training import losses
-from training.config import ConfigError, TrainingConfig, config_from_checkpoint, load_config
+from training.config import (ConfigError, TrainingConfig, built_in_config_names, config_from_checkpoint,
+                             load_config)
 
 CHECKPOINT_FORMAT = 1
 LOG_TERMS = ("cd_coarse", "cd_dense", "denoise", "repulsion", "skeleton", "gan", "variance", "discriminator",
@@ -480,7 +481,7 @@ def require_same_config(given: TrainingConfig, saved: dict, source: Path) -> Non
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m training.train", description=__doc__.split("\n")[0])
     parser.add_argument("--config", required=True,
-                        help="a TOML file or a built-in name: tiny, small, small_push, paper")
+                        help=f"a TOML file or a built-in name: {', '.join(built_in_config_names())}")
     parser.add_argument("--variant", help="override the config's variant: adapointr, joint-gs, joint-gsv")
     parser.add_argument("--data", type=Path, required=True, help="a dataset folder (headless/generate.py --views)")
     parser.add_argument("--out", type=Path, required=True, help="the run folder")

@@ -82,3 +82,13 @@ def test_small_push_is_small_with_the_radius_head_and_the_straight_through_push_
     assert changed(small.train, push.train) == {"dense_outside_skeleton_from_epoch": (0, 8)}
     assert changed(small.loss, push.loss) == {"skeleton_radius": (0.0, 1.0)}
     assert (push.size, push.variant) == ("small", "joint-gsv")
+
+
+def test_the_built_in_names_are_the_shipped_files_and_the_cli_help_lists_them(capsys):
+    from training.config import built_in_config_names
+    from training.train import main
+
+    assert built_in_config_names() == ["paper", "small", "small_push", "tiny"]
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    assert "paper, small, small_push, tiny" in " ".join(capsys.readouterr().out.split())
