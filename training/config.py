@@ -71,6 +71,11 @@ class LossSettings:
     # placed on the model's own tube (dense_outside_skeleton) before its radii are right. With
     # [model] skeleton_radius_head it trains the head only, and the skeleton term the published radius.
     skeleton_radius: float = 0.0
+    # skeleton_radius's pairs whose true centre lies within skeleton_radius_junction_reach_m of the
+    # junction, along the axis, weigh 1 + this (0: every pair alike). The diameter is read from the
+    # radii of that stretch (real2sim.traits, "base"), and there thick branches' radii read thin.
+    skeleton_radius_junction_weight: float = 0.0
+    skeleton_radius_junction_reach_m: float = 0.15
     variance: float = 10.0
     variance_from_epoch: int = 0  # in stage 2; stage 1 never uses the variance loss
     # The generator's adversarial term is 0 before this epoch (the discriminator trains from the start):
@@ -108,6 +113,11 @@ class LossSettings:
     def __post_init__(self) -> None:
         if self.variance_near_only and not self.variance_uses_radii:
             raise ValueError("variance_near_only needs variance_uses_radii = true (the offsets are from the radii)")
+        if self.skeleton_radius_junction_weight < 0:
+            raise ValueError(f"skeleton_radius_junction_weight must be >= 0, got {self.skeleton_radius_junction_weight}")
+        if self.skeleton_radius_junction_reach_m <= 0:
+            raise ValueError("skeleton_radius_junction_reach_m must be > 0, got "
+                             f"{self.skeleton_radius_junction_reach_m}")
         if not 0.0 <= self.interior_margin < 1.0:
             raise ValueError(f"interior_margin must be in [0, 1), got {self.interior_margin}")
 

@@ -36,6 +36,7 @@ __all__ = [
     "skeleton_sampling_loss",
     "skeleton_cd_loss",
     "skeleton_radius_loss",
+    "junction_weights",
     "variance_loss",
     "surface_loss",
     "balance_loss",
@@ -251,11 +252,14 @@ def skeleton_cd_loss(pred: Tensor, gt: Tensor, pred_radii: Tensor | None = None,
         return loss
 
 
-def skeleton_radius_loss(pred: Tensor, gt: Tensor, pred_radii: Tensor, gt_radii: Tensor) -> Tensor:
+def skeleton_radius_loss(pred: Tensor, gt: Tensor, pred_radii: Tensor, gt_radii: Tensor,
+                         gt_weights: Tensor | None = None) -> Tensor:
     """Per sample mean |r_pred - r_gt| of each skeleton point's nearest counterpart, both directions summed; batch mean.
 
     ``pred`` (B, S, 3) and ``gt`` (B, T, 3) skeleton centres, ``pred_radii`` (B, S) and ``gt_radii``
-    (B, T). The pairing is by the centres and carries no gradient: this trains the radii only.
+    (B, T). The pairing is by the centres and carries no gradient: this trains the radii only. With
+    ``gt_weights`` (B, T), positive, each mean is weighted by the true point of its pair (see
+    :func:`junction_weights`).
     """
     _check_points("pred", pred)
     _check_points("gt", gt)
@@ -263,9 +267,25 @@ def skeleton_radius_loss(pred: Tensor, gt: Tensor, pred_radii: Tensor, gt_radii:
         p, g = _f32(pred).detach(), _f32(gt).detach()
         rp = _radii("pred_radii", pred_radii, *pred.shape[:2])
         rg = _radii("gt_radii", gt_radii, *gt.shape[:2])
+        w = torch.ones_like(rg) if gt_weights is None else _radii("gt_weights", gt_weights, *gt.shape[:2]).detach()
         _, p_to_g = ops.nearest_neighbour(p, g)
         _, g_to_p = ops.nearest_neighbour(g, p)
-        return ((rp - rg.gather(1, p_to_g)).abs().mean(1) + (rg - rp.gather(1, g_to_p)).abs().mean(1)).mean()
+        w_p = w.gather(1, p_to_g)
+        pred_side = ((rp - rg.gather(1, p_to_g)).abs() * w_p).sum(1) / w_p.sum(1)
+        true_side = ((rg - rp.gather(1, g_to_p)).abs() * w).sum(1) / w.sum(1)
+        return (pred_side + true_side).mean()
+
+
+def junction_weights(gt: Tensor, scale_m: Tensor, reach_m: float, extra: float) -> Tensor:
+    """Weights (B, T): 1 + extra at the true centres within reach_m (metres, along the axis) of the first, else 1.
+
+    ``gt`` (B, T, 3) true centres in normalised units, ordered from the junction as the dataset
+    stores them; ``scale_m`` (B,) the normalisation's scale, so arc length x scale_m is in metres.
+    """
+    _check_points("gt", gt)
+    steps = (gt[:, 1:] - gt[:, :-1]).norm(dim=-1)  # (B, T - 1)
+    arc = torch.cat([torch.zeros_like(steps[:, :1]), steps.cumsum(1)], dim=1) * scale_m.reshape(-1, 1)
+    return 1.0 + extra * (arc <= reach_m).to(gt.dtype)
 
 
 def variance_loss(points: Tensor, skeleton: Tensor, skeleton_radii: Tensor | None = None,

@@ -104,8 +104,14 @@ def generator_losses(outputs: dict, batch: dict, run: Run, epoch: int) -> dict[s
             radii = (published_radii, batch["skeleton_radii"]) if w.skeleton_radii else (None, None)
             terms["skeleton"] = w.skeleton * losses.skeleton_cd_loss(outputs["skeleton"], batch["skeleton"], *radii)
             if w.skeleton_radius > 0:
+                weights = None
+                if w.skeleton_radius_junction_weight > 0:
+                    weights = losses.junction_weights(batch["skeleton"], batch["scale"],
+                                                      w.skeleton_radius_junction_reach_m,
+                                                      w.skeleton_radius_junction_weight)
                 terms["skeleton_radius"] = w.skeleton_radius * losses.skeleton_radius_loss(
-                    outputs["skeleton"], batch["skeleton"], outputs["skeleton_radii"], batch["skeleton_radii"])
+                    outputs["skeleton"], batch["skeleton"], outputs["skeleton_radii"], batch["skeleton_radii"],
+                    weights)
     if run.discriminator is not None and epoch >= w.gan_from_epoch:
         # Not detached: the adversarial gradient must reach the completion network (a published defect).
         fake = random_subset(outputs["dense"], w.gan_points)

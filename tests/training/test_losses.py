@@ -229,6 +229,46 @@ def test_skeleton_radius_loss_matches_brute_force_and_trains_the_radii_only():
         losses.skeleton_radius_loss(f(pred), f(gt), f(rp[:, :20]), f(rg))
 
 
+def test_skeleton_radius_loss_weighted_by_the_true_points_matches_brute_force():
+    rng = np.random.default_rng(4)
+    pred, gt = rng.normal(size=(2, 30, 3)), rng.normal(size=(2, 40, 3))
+    rp, rg = rng.uniform(0.01, 0.05, (2, 30)), rng.uniform(0.01, 0.05, (2, 40))
+    weights = rng.uniform(0.5, 5.0, (2, 40))
+    expected = []
+    for b in range(2):
+        d = ((pred[b][:, None] - gt[b][None]) ** 2).sum(-1)
+        to_gt, to_pred = d.argmin(1), d.argmin(0)
+        pred_side = np.average(np.abs(rp[b] - rg[b][to_gt]), weights=weights[b][to_gt])
+        true_side = np.average(np.abs(rg[b] - rp[b][to_pred]), weights=weights[b])
+        expected.append(pred_side + true_side)
+    f = lambda a: torch.tensor(a, dtype=torch.float32)  # noqa: E731
+    value = losses.skeleton_radius_loss(f(pred), f(gt), f(rp), f(rg), f(weights))
+    assert value.item() == pytest.approx(float(np.mean(expected)), rel=1e-5)
+    unweighted = losses.skeleton_radius_loss(f(pred), f(gt), f(rp), f(rg))
+    assert losses.skeleton_radius_loss(f(pred), f(gt), f(rp), f(rg), torch.full((2, 40), 3.0)).item() == \
+        pytest.approx(unweighted.item(), rel=1e-6)  # only the ratio of weights counts
+    with pytest.raises(ValueError, match="gt_weights"):
+        losses.skeleton_radius_loss(f(pred), f(gt), f(rp), f(rg), f(weights[:, :20]))
+
+
+def test_junction_weights_cover_the_first_reach_in_metres_along_a_bent_axis():
+    # 0.01 normalised units between centres, turning by 90 degrees halfway; scale 2 m makes each step 0.02 m.
+    half = np.arange(50)[:, None] * np.array([[0.01, 0.0, 0.0]])
+    axis = np.concatenate([half, half[-1] + np.arange(1, 51)[:, None] * np.array([[0.0, 0.0, 0.01]])])
+    gt = torch.tensor(np.stack([axis, axis[::-1].copy()]), dtype=torch.float32)
+    weights = losses.junction_weights(gt, torch.tensor([2.0, 0.2]), reach_m=0.151, extra=4.0)
+    assert weights.shape == (2, 100)
+    assert torch.equal(weights[0], torch.tensor([5.0] * 8 + [1.0] * 92))  # arcs 0 .. 0.14 m
+    # 0.002 m steps: arcs 0 .. 0.15 m, round the bend (by straight distance all 100 centres lie within 0.151 m).
+    assert torch.equal(weights[1], torch.tensor([5.0] * 76 + [1.0] * 24))
+    from training.config import ConfigError, config_from_dict
+
+    with pytest.raises(ConfigError, match=r"bad.toml: \[loss\]: skeleton_radius_junction_weight must be >= 0"):
+        config_from_dict({"loss": {"skeleton_radius_junction_weight": -1.0}}, "bad.toml")
+    with pytest.raises(ConfigError, match=r"bad.toml: \[loss\]: skeleton_radius_junction_reach_m must be > 0"):
+        config_from_dict({"loss": {"skeleton_radius_junction_reach_m": 0.0}}, "bad.toml")
+
+
 # --------------------------------------------------------------------------- variance
 
 def _branch(radius_at, count=50, ring=24, noise=0.0, seed=0):

@@ -106,6 +106,14 @@ def test_stage_two_skeleton_term_supervises_the_radii(branch_dataset):
     radius_only = losses.skeleton_radius_loss(outputs["skeleton"], batch["skeleton"], outputs["skeleton_radii"],
                                               batch["skeleton_radii"])
     assert own.item() == pytest.approx(2.0 * radius_only.item(), rel=1e-6) and own.item() > 0
+    run.config = replace(config, loss=replace(config.loss, skeleton_radius=2.0, skeleton_radius_junction_weight=4.0,
+                                              skeleton_radius_junction_reach_m=0.1))
+    weighted = generator_losses(outputs, batch, run, epoch=0)["skeleton_radius"]
+    weights = losses.junction_weights(batch["skeleton"], batch["scale"], 0.1, 4.0)
+    assert 1.0 in weights and 5.0 in weights  # the tiny sample's axis runs past 0.1 m
+    assert weighted.item() == pytest.approx(2.0 * losses.skeleton_radius_loss(
+        outputs["skeleton"], batch["skeleton"], outputs["skeleton_radii"], batch["skeleton_radii"], weights).item(),
+        rel=1e-6)
 
 
 def test_with_the_radius_head_the_skeleton_term_trains_the_published_radius_and_its_own_term_the_head(
