@@ -20,6 +20,10 @@ CONFIG_FOLDER = Path(__file__).resolve().parent / "configs"
 # loss and training.evaluate's surface offset). At 1.5 the complete clouds of fb16 score 0.0003
 # (normalised); at 3 the trunk around the junction reaches in (0.004).
 SURFACE_REACH_RADII = 1.5
+# How far along the true axis from the junction the radii count for the diameter: real2sim.traits
+# reads it from the first ten 1 cm samples outside the trunk (its "base" method), and a trunk's
+# radius is a few cm. skeleton_radius_junction_weight's reach, and training.evaluate's junction radii.
+JUNCTION_REACH_M = 0.15
 
 
 class ConfigError(ValueError):
@@ -73,9 +77,9 @@ class LossSettings:
     skeleton_radius: float = 0.0
     # skeleton_radius's pairs whose true centre lies within skeleton_radius_junction_reach_m of the
     # junction, along the axis, weigh 1 + this (0: every pair alike). The diameter is read from the
-    # radii of that stretch (real2sim.traits, "base"), and there thick branches' radii read thin.
+    # radii of that stretch, and there thick branches' radii read thin (docs/training.md, session 29).
     skeleton_radius_junction_weight: float = 0.0
-    skeleton_radius_junction_reach_m: float = 0.15
+    skeleton_radius_junction_reach_m: float = JUNCTION_REACH_M
     variance: float = 10.0
     variance_from_epoch: int = 0  # in stage 2; stage 1 never uses the variance loss
     # The generator's adversarial term is 0 before this epoch (the discriminator trains from the start):

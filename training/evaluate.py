@@ -10,7 +10,8 @@ true axis) lie from its true surface, as a mean absolute and a mean signed value
 the completion reads the branch thin); null for a view with no point near the axis. The same
 for the partial (the model's 2048 input points) says whether the completion's surface is better
 than the scan's. Each skeleton radius is compared with its nearest true centre's, as an absolute
-and a signed mean in mm.
+and a signed mean in mm, over the whole skeleton and over the points whose true centre lies within
+JUNCTION_REACH_M of the junction along the axis, where the diameter is read (null where none does).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from pathlib import Path
 import torch
 
 from training import ops
-from training.config import SURFACE_REACH_RADII, ConfigError, config_from_checkpoint
+from training.config import JUNCTION_REACH_M, SURFACE_REACH_RADII, ConfigError, config_from_checkpoint
 
 FSCORE_THRESHOLD_M = 0.01  # 1 cm: the scale of a branch diameter error that changes a pruning decision
 
@@ -74,8 +75,12 @@ def _batch_records(model, batch: dict, view: int, with_skeleton: bool) -> list[d
         metrics["skeleton_cd_l1_x1000"] = 1000 * ops.chamfer_distance(skeleton, true_skeleton, norm="l1")
         _, nearest = ops.nearest_neighbour(skeleton, true_skeleton)
         matched = torch.gather(true_radii, 1, nearest)
-        metrics["skeleton_radius_mae_mm"] = 1000 * (radii - matched).abs().mean(dim=1)
-        metrics["skeleton_radius_bias_mm"] = 1000 * (radii - matched).mean(dim=1)  # negative: radii too thin
+        error_mm = 1000 * (radii - matched)
+        metrics["skeleton_radius_mae_mm"] = error_mm.abs().mean(dim=1)
+        metrics["skeleton_radius_bias_mm"] = error_mm.mean(dim=1)  # negative: radii too thin
+        at_junction = torch.gather(ops.arc_length_from_first(true_skeleton), 1, nearest) <= JUNCTION_REACH_M
+        metrics["skeleton_radius_junction_mae_mm"] = _masked_mean(error_mm.abs(), at_junction)
+        metrics["skeleton_radius_junction_bias_mm"] = _masked_mean(error_mm, at_junction)
     value = lambda v: None if math.isnan(v) else v  # noqa: E731
     return [{"sample_id": batch["sample_id"][i], "view": view, **{k: value(float(v[i])) for k, v in metrics.items()}}
             for i in range(len(dense))]
@@ -84,10 +89,14 @@ def _batch_records(model, batch: dict, view: int, with_skeleton: bool) -> list[d
 def _surface_offset_mm(points: torch.Tensor, centres: torch.Tensor, radii: torch.Tensor) -> tuple:
     """(B,) mean |offset| and mean signed offset (mm) of the points near the true axis; nan where none is."""
     offsets, near = ops.surface_offsets(points, centres, radii, SURFACE_REACH_RADII)
-    counted = near.sum(1).to(points.dtype)
-    mean = lambda values: torch.where(  # noqa: E731
-        counted > 0, torch.where(near, values, torch.zeros_like(values)).sum(1) / counted.clamp_min(1), torch.nan)
-    return 1000 * mean(offsets.abs()), 1000 * mean(offsets)
+    return 1000 * _masked_mean(offsets.abs(), near), 1000 * _masked_mean(offsets, near)
+
+
+def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(B,) mean of values (B, N) where mask (B, N) holds; nan in a row where it holds nowhere."""
+    counted = mask.sum(1).to(values.dtype)
+    total = torch.where(mask, values, torch.zeros_like(values)).sum(1)
+    return torch.where(counted > 0, total / counted.clamp_min(1), torch.nan)
 
 
 def _means(records: list[dict]) -> dict:

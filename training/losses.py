@@ -283,9 +283,8 @@ def junction_weights(gt: Tensor, scale_m: Tensor, reach_m: float, extra: float) 
     stores them; ``scale_m`` (B,) the normalisation's scale, so arc length x scale_m is in metres.
     """
     _check_points("gt", gt)
-    steps = (gt[:, 1:] - gt[:, :-1]).norm(dim=-1)  # (B, T - 1)
-    arc = torch.cat([torch.zeros_like(steps[:, :1]), steps.cumsum(1)], dim=1) * scale_m.reshape(-1, 1)
-    return 1.0 + extra * (arc <= reach_m).to(gt.dtype)
+    arc_m = ops.arc_length_from_first(gt) * scale_m.reshape(-1, 1)
+    return 1.0 + extra * (arc_m <= reach_m).to(gt.dtype)
 
 
 def variance_loss(points: Tensor, skeleton: Tensor, skeleton_radii: Tensor | None = None,

@@ -38,6 +38,7 @@ except ImportError:  # pragma: no cover - exercised where scipy is absent
 __all__ = [
     "DEFAULT_CHUNK",
     "SEARCHES",
+    "arc_length_from_first",
     "axis_offsets",
     "ball_query",
     "ball_query_scales",
@@ -402,6 +403,13 @@ def fscore(pred: Tensor, gt: Tensor, threshold: float, chunk: int | None = DEFAU
             total > 0, 2 * precision * recall / torch.where(total > 0, total, torch.ones_like(total)),
             torch.zeros_like(total),
         )
+
+
+def arc_length_from_first(points: Tensor) -> Tensor:
+    """Arc length (B, N) along each polyline (B, N, 3) from its first point, in the points' units."""
+    _check_cloud("points", points)
+    steps = (points[:, 1:] - points[:, :-1]).norm(dim=-1)
+    return torch.cat([steps.new_zeros(steps.shape[0], 1), steps.cumsum(1)], dim=1)
 
 
 def _check_tube(points: Tensor, centres: Tensor, radii: Tensor) -> None:

@@ -493,6 +493,15 @@ def random_chain(seed, count, spread):
     return chain, radii, chain[:, rng.integers(0, 30, count)] + spread * rng.normal(size=(2, count, 3))
 
 
+def test_arc_length_from_first_matches_numpy():
+    rng = np.random.default_rng(5)
+    points = rng.normal(size=(3, 40, 3))
+    expected = np.concatenate([np.zeros((3, 1)), np.cumsum(np.linalg.norm(np.diff(points, axis=1), axis=-1), 1)], 1)
+    arc = ops.arc_length_from_first(torch.tensor(points))
+    np.testing.assert_allclose(arc.numpy(), expected, rtol=1e-12)
+    assert ops.arc_length_from_first(torch.zeros(1, 1, 3)).tolist() == [[0.0]]
+
+
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_surface_offsets_match_numpy(dtype):
     chain, radii, points = random_chain(7, 200, 0.03)

@@ -408,4 +408,26 @@ def test_evaluate_reads_radii_half_again_too_thick_as_half_the_true_radius_in_mm
         assert a["skeleton_radius_mae_mm"] == pytest.approx(0.5 * float(true_radius_mm[i]), rel=1e-4)
         assert a["skeleton_radius_bias_mm"] == pytest.approx(a["skeleton_radius_mae_mm"], rel=1e-6)
         assert b["skeleton_radius_bias_mm"] == pytest.approx(-a["skeleton_radius_mae_mm"], rel=1e-4)
+
+
+def test_evaluate_reads_the_junction_radii_over_the_first_reach_of_the_true_axis_only(branch_dataset):
+    from training.config import JUNCTION_REACH_M
+    from training.evaluate import _batch_records
+
+    dataset = BranchDataset(branch_dataset, "train", 2048, augment=False, seed=0)
+    batch = collate([dataset[0], dataset[1]])
+    centres_m = (batch["skeleton"] * batch["scale"][:, None, None]).numpy().astype(np.float64)
+    arc_m = np.concatenate([np.zeros((2, 1)), np.cumsum(np.linalg.norm(np.diff(centres_m, axis=1), axis=-1), 1)], 1)
+    near = torch.from_numpy(arc_m <= JUNCTION_REACH_M)
+    assert near.any(1).all() and not near.all(1).any()  # the fixture's axes run past the reach
+    far_thick = lambda partial: {"dense": batch["complete"], "skeleton": batch["skeleton"],  # noqa: E731
+                                 "skeleton_radii": torch.where(near, 1.0, 1.5) * batch["skeleton_radii"]}
+    near_thin = lambda partial: {**far_thick(partial),  # noqa: E731
+                                 "skeleton_radii": torch.where(near, 0.5, 1.0) * batch["skeleton_radii"]}
+    radius_mm = 1000 * batch["skeleton_radii"] * batch["scale"][:, None]
+    for i, (a, b) in enumerate(zip(_batch_records(far_thick, batch, 0, True), _batch_records(near_thin, batch, 0, True))):
+        assert a["skeleton_radius_junction_mae_mm"] == a["skeleton_radius_junction_bias_mm"] == 0.0
+        assert a["skeleton_radius_bias_mm"] > 0
+        assert b["skeleton_radius_junction_bias_mm"] == pytest.approx(-0.5 * float(radius_mm[i][near[i]].mean()), rel=1e-4)
+        assert b["skeleton_radius_junction_mae_mm"] == pytest.approx(-b["skeleton_radius_junction_bias_mm"], rel=1e-6)
         assert a["skeleton_cd_l1_x1000"] < 1e-3
