@@ -78,6 +78,7 @@ class LossSettings:
     # skeleton_radius's pairs whose true centre lies within skeleton_radius_junction_reach_m of the
     # junction, along the axis, weigh 1 + this (0: every pair alike). The diameter is read from the
     # radii of that stretch, and there thick branches' radii read thin (docs/training.md, session 29).
+    # Measured at 4 (run 40, session 30): the thick bases' radii no less thin, diameters worse.
     skeleton_radius_junction_weight: float = 0.0
     skeleton_radius_junction_reach_m: float = JUNCTION_REACH_M
     variance: float = 10.0
