@@ -119,7 +119,8 @@ class LossSettings:
         if self.variance_near_only and not self.variance_uses_radii:
             raise ValueError("variance_near_only needs variance_uses_radii = true (the offsets are from the radii)")
         if self.skeleton_radius_junction_weight < 0:
-            raise ValueError(f"skeleton_radius_junction_weight must be >= 0, got {self.skeleton_radius_junction_weight}")
+            raise ValueError("skeleton_radius_junction_weight must be >= 0, got "
+                             f"{self.skeleton_radius_junction_weight}")
         if self.skeleton_radius_junction_reach_m <= 0:
             raise ValueError("skeleton_radius_junction_reach_m must be > 0, got "
                              f"{self.skeleton_radius_junction_reach_m}")

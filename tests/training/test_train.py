@@ -408,6 +408,7 @@ def test_evaluate_reads_radii_half_again_too_thick_as_half_the_true_radius_in_mm
         assert a["skeleton_radius_mae_mm"] == pytest.approx(0.5 * float(true_radius_mm[i]), rel=1e-4)
         assert a["skeleton_radius_bias_mm"] == pytest.approx(a["skeleton_radius_mae_mm"], rel=1e-6)
         assert b["skeleton_radius_bias_mm"] == pytest.approx(-a["skeleton_radius_mae_mm"], rel=1e-4)
+        assert a["skeleton_cd_l1_x1000"] < 1e-3
 
 
 def test_evaluate_reads_the_junction_radii_over_the_first_reach_of_the_true_axis_only(branch_dataset):
@@ -425,9 +426,10 @@ def test_evaluate_reads_the_junction_radii_over_the_first_reach_of_the_true_axis
     near_thin = lambda partial: {**far_thick(partial),  # noqa: E731
                                  "skeleton_radii": torch.where(near, 0.5, 1.0) * batch["skeleton_radii"]}
     radius_mm = 1000 * batch["skeleton_radii"] * batch["scale"][:, None]
-    for i, (a, b) in enumerate(zip(_batch_records(far_thick, batch, 0, True), _batch_records(near_thin, batch, 0, True))):
+    records = zip(_batch_records(far_thick, batch, 0, True), _batch_records(near_thin, batch, 0, True))
+    for i, (a, b) in enumerate(records):
         assert a["skeleton_radius_junction_mae_mm"] == a["skeleton_radius_junction_bias_mm"] == 0.0
         assert a["skeleton_radius_bias_mm"] > 0
-        assert b["skeleton_radius_junction_bias_mm"] == pytest.approx(-0.5 * float(radius_mm[i][near[i]].mean()), rel=1e-4)
+        expected_mm = -0.5 * float(radius_mm[i][near[i]].mean())
+        assert b["skeleton_radius_junction_bias_mm"] == pytest.approx(expected_mm, rel=1e-4)
         assert b["skeleton_radius_junction_mae_mm"] == pytest.approx(-b["skeleton_radius_junction_bias_mm"], rel=1e-6)
-        assert a["skeleton_cd_l1_x1000"] < 1e-3
