@@ -10,8 +10,9 @@ true axis) lie from its true surface, as a mean absolute and a mean signed value
 the completion reads the branch thin); null for a view with no point near the axis. The same
 for the partial (the model's 2048 input points) says whether the completion's surface is better
 than the scan's. Each skeleton radius is compared with its nearest true centre's, as an absolute
-and a signed mean in mm, over the whole skeleton and over the points whose true centre lies within
-JUNCTION_REACH_M of the junction along the axis, where the diameter is read (null where none does).
+and a signed mean in mm. Both are also reported over the first JUNCTION_REACH_M of the true axis
+from the junction only (junction_ in their names; null where nothing lies there): the stretch the
+diameter is read from.
 """
 
 from __future__ import annotations
@@ -67,8 +68,8 @@ def _batch_records(model, batch: dict, view: int, with_skeleton: bool) -> list[d
         "fscore": ops.fscore(dense, complete, FSCORE_THRESHOLD_M),
     }
     for name, points in (("surface", dense), ("partial_surface", to_metres(batch["partial"]))):
-        offset_mm, bias_mm = _surface_offset_mm(points, true_skeleton, true_radii)
-        metrics[f"{name}_offset_mm"], metrics[f"{name}_bias_mm"] = offset_mm, bias_mm
+        metrics.update({f"{name}_{key}": value for key, value in
+                        surface_offsets_mm(points, true_skeleton, true_radii).items()})
     if with_skeleton:
         skeleton = to_metres(outputs["skeleton"])
         radii = outputs["skeleton_radii"] * batch["scale"][:, None]
@@ -86,10 +87,19 @@ def _batch_records(model, batch: dict, view: int, with_skeleton: bool) -> list[d
             for i in range(len(dense))]
 
 
-def _surface_offset_mm(points: torch.Tensor, centres: torch.Tensor, radii: torch.Tensor) -> tuple:
-    """(B,) mean |offset| and mean signed offset (mm) of the points near the true axis; nan where none is."""
-    offsets, near = ops.surface_offsets(points, centres, radii, SURFACE_REACH_RADII)
-    return 1000 * _masked_mean(offsets.abs(), near), 1000 * _masked_mean(offsets, near)
+def surface_offsets_mm(points_m: torch.Tensor, centres_m: torch.Tensor, radii_m: torch.Tensor) -> dict:
+    """(B, N, 3) points, (B, S, 3) true centres from the junction, (B, S) radii (m) -> (B,) offsets (mm) by name.
+
+    offset_mm and bias_mm: the mean |offset| and mean signed offset from the true surface of the
+    points near the true axis; junction_offset_mm and junction_bias_mm: the same over those whose
+    nearest centre lies within JUNCTION_REACH_M of the junction along the axis. nan where none is.
+    """
+    offsets_m, near = ops.surface_offsets(points_m, centres_m, radii_m, SURFACE_REACH_RADII)
+    _, nearest = ops.nearest_neighbour(points_m, centres_m)
+    at_junction = near & (torch.gather(ops.arc_length_from_first(centres_m), 1, nearest) <= JUNCTION_REACH_M)
+    return {"offset_mm": 1000 * _masked_mean(offsets_m.abs(), near), "bias_mm": 1000 * _masked_mean(offsets_m, near),
+            "junction_offset_mm": 1000 * _masked_mean(offsets_m.abs(), at_junction),
+            "junction_bias_mm": 1000 * _masked_mean(offsets_m, at_junction)}
 
 
 def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

@@ -359,7 +359,7 @@ def test_evaluate_reports_metres_for_every_sample_and_view(branch_dataset, tmp_p
     assert result["samples"] == 2 and result["views"] == 2 and len(result["records"]) == 4
     summary = result["summary"]
     assert {"cd_l1_x1000", "cd_l2_x1000", "fscore", "surface_offset_mm", "surface_bias_mm", "partial_surface_offset_mm",
-            "partial_surface_bias_mm", "skeleton_cd_l1_x1000", "skeleton_radius_mae_mm",
+            "partial_surface_bias_mm", "surface_junction_offset_mm", "surface_junction_bias_mm", "skeleton_cd_l1_x1000", "skeleton_radius_mae_mm",
             "skeleton_radius_bias_mm"} <= set(summary)
     # an untrained tiny model on tubes of 30-60 cm: CD-l1 of centimetres, not of normalised units
     assert 1 < summary["cd_l1_x1000"] < 500 and 0 <= summary["fscore"] <= 1
@@ -392,7 +392,31 @@ def test_evaluate_surface_offset_is_millimetres_off_the_true_surface(branch_data
         radii = np.interp(along.numpy(), np.linspace(0, length, 100), (batch["skeleton_radii"][i] * batch["scale"][i]).numpy())
         assert b["surface_bias_mm"] == pytest.approx(-200 * radii.mean(), rel=0.03)
         assert b["surface_offset_mm"] == pytest.approx(-b["surface_bias_mm"], rel=1e-5)
+        assert b["surface_junction_bias_mm"] < -0.3 and abs(a["surface_junction_bias_mm"]) < 0.05
         assert a["partial_surface_offset_mm"] == b["partial_surface_offset_mm"] < 0.05  # the fixture's views lie on the tube
+
+
+def test_evaluate_reads_the_junction_surface_over_the_first_reach_of_the_true_axis_only(branch_dataset):
+    """Shrinking toward the axis only the points whose nearest true centre lies past the reach leaves the junction at 0."""
+    from training.config import JUNCTION_REACH_M
+    from training.evaluate import _batch_records
+
+    dataset = BranchDataset(branch_dataset, "train", 2048, augment=False, seed=0)
+    batch = collate([dataset[0], dataset[1]])
+    start, end = batch["skeleton"][:, :1], batch["skeleton"][:, -1:]
+    axis = (end - start) / torch.linalg.norm(end - start, dim=-1, keepdim=True)
+    complete, centres = batch["complete"].numpy(), batch["skeleton"].numpy()
+    nearest = np.stack([np.argmin(((c[:, None] - k[None]) ** 2).sum(-1), axis=1) for c, k in zip(complete, centres)])
+    arc_m = np.concatenate([np.zeros((2, 1)), np.cumsum(np.linalg.norm(np.diff(centres, axis=1), axis=-1), 1)], 1)
+    arc_m *= batch["scale"].numpy()[:, None]
+    past_reach = torch.from_numpy(np.take_along_axis(arc_m, nearest, 1) > JUNCTION_REACH_M)[..., None]
+    assert past_reach.any(1).all() and not past_reach.all(1).any()
+    foot = start + ((batch["complete"] - start) * axis).sum(-1, keepdim=True) * axis
+    shrunk_past_reach = torch.where(past_reach, foot + 0.8 * (batch["complete"] - foot), batch["complete"])
+    records = _batch_records(lambda partial: {"dense": shrunk_past_reach}, batch, 0, with_skeleton=False)
+    for record in records:
+        assert abs(record["surface_junction_offset_mm"]) < 0.05 and abs(record["surface_junction_bias_mm"]) < 0.05
+        assert record["surface_bias_mm"] < -0.3  # past the reach the branch reads thin
 
 
 def test_evaluate_reads_radii_half_again_too_thick_as_half_the_true_radius_in_mm(branch_dataset):
