@@ -359,8 +359,8 @@ def test_evaluate_reports_metres_for_every_sample_and_view(branch_dataset, tmp_p
     assert result["samples"] == 2 and result["views"] == 2 and len(result["records"]) == 4
     summary = result["summary"]
     assert {"cd_l1_x1000", "cd_l2_x1000", "fscore", "surface_offset_mm", "surface_bias_mm", "partial_surface_offset_mm",
-            "partial_surface_bias_mm", "surface_junction_offset_mm", "surface_junction_bias_mm", "skeleton_cd_l1_x1000", "skeleton_radius_mae_mm",
-            "skeleton_radius_bias_mm"} <= set(summary)
+            "partial_surface_bias_mm", "surface_junction_offset_mm", "surface_junction_bias_mm", "skeleton_cd_l1_x1000",
+            "skeleton_radius_mae_mm", "skeleton_radius_bias_mm"} <= set(summary)
     # an untrained tiny model on tubes of 30-60 cm: CD-l1 of centimetres, not of normalised units
     assert 1 < summary["cd_l1_x1000"] < 500 and 0 <= summary["fscore"] <= 1
 
@@ -397,7 +397,7 @@ def test_evaluate_surface_offset_is_millimetres_off_the_true_surface(branch_data
 
 
 def test_evaluate_reads_the_junction_surface_over_the_first_reach_of_the_true_axis_only(branch_dataset):
-    """Shrinking toward the axis only the points whose nearest true centre lies past the reach leaves the junction at 0."""
+    """Only the points whose nearest true centre lies past the reach shrunk toward the axis: the junction reads 0."""
     from training.config import JUNCTION_REACH_M
     from training.evaluate import _batch_records
 
