@@ -74,14 +74,8 @@ def _batch_records(model, batch: dict, view: int, with_skeleton: bool) -> list[d
         skeleton = to_metres(outputs["skeleton"])
         radii = outputs["skeleton_radii"] * batch["scale"][:, None]
         metrics["skeleton_cd_l1_x1000"] = 1000 * ops.chamfer_distance(skeleton, true_skeleton, norm="l1")
-        _, nearest = ops.nearest_neighbour(skeleton, true_skeleton)
-        matched = torch.gather(true_radii, 1, nearest)
-        error_mm = 1000 * (radii - matched)
-        metrics["skeleton_radius_mae_mm"] = error_mm.abs().mean(dim=1)
-        metrics["skeleton_radius_bias_mm"] = error_mm.mean(dim=1)  # negative: radii too thin
-        at_junction = torch.gather(ops.arc_length_from_first(true_skeleton), 1, nearest) <= JUNCTION_REACH_M
-        metrics["skeleton_radius_junction_mae_mm"] = _masked_mean(error_mm.abs(), at_junction)
-        metrics["skeleton_radius_junction_bias_mm"] = _masked_mean(error_mm, at_junction)
+        metrics.update({f"skeleton_radius_{key}": value for key, value in
+                        skeleton_radius_errors_mm(skeleton, radii, true_skeleton, true_radii).items()})
     value = lambda v: None if math.isnan(v) else v  # noqa: E731
     return [{"sample_id": batch["sample_id"][i], "view": view, **{k: value(float(v[i])) for k, v in metrics.items()}}
             for i in range(len(dense))]
@@ -100,6 +94,22 @@ def surface_offsets_mm(points_m: torch.Tensor, centres_m: torch.Tensor, radii_m:
     return {"offset_mm": 1000 * _masked_mean(offsets_m.abs(), near), "bias_mm": 1000 * _masked_mean(offsets_m, near),
             "junction_offset_mm": 1000 * _masked_mean(offsets_m.abs(), at_junction),
             "junction_bias_mm": 1000 * _masked_mean(offsets_m, at_junction)}
+
+
+def skeleton_radius_errors_mm(centres_m: torch.Tensor, radii_m: torch.Tensor, true_centres_m: torch.Tensor,
+                              true_radii_m: torch.Tensor) -> dict:
+    """(B, S, 3)/(B, S) skeleton and (B, T, 3)/(B, T) true skeleton from the junction (m) -> (B,) errors (mm) by name.
+
+    Each radius minus its nearest true centre's: mae_mm and bias_mm (negative: too thin) over the
+    skeleton; junction_mae_mm and junction_bias_mm over the points matched within JUNCTION_REACH_M
+    of the junction along the true axis (nan where none is).
+    """
+    _, nearest = ops.nearest_neighbour(centres_m, true_centres_m)
+    error_mm = 1000 * (radii_m - torch.gather(true_radii_m, 1, nearest))
+    at_junction = torch.gather(ops.arc_length_from_first(true_centres_m), 1, nearest) <= JUNCTION_REACH_M
+    return {"mae_mm": error_mm.abs().mean(dim=1), "bias_mm": error_mm.mean(dim=1),
+            "junction_mae_mm": _masked_mean(error_mm.abs(), at_junction),
+            "junction_bias_mm": _masked_mean(error_mm, at_junction)}
 
 
 def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
