@@ -3,7 +3,8 @@
     python -m training.train --config tiny --data DIR --out RUN [--stage 1|2] [--init CKPT] [--resume] [--epochs N]
     torchrun --nproc_per_node 2 -m training.train --config small --data DIR --out RUN
 
-RUN/last.pt is written every epoch, RUN/best.pt when the validation CD-l1 improves, and
+RUN/last.pt is written every epoch, RUN/best.pt when the validation figure [train] best_by names
+(CD-l1 by default) improves, and
 RUN/log.csv always (TensorBoard too when installed). --resume continues from RUN/last.pt
 exactly: data order, augmentation and noise are reseeded from (seed, epoch) at every epoch.
 """
@@ -25,14 +26,16 @@ from torch import nn
 from torch.utils.data import DataLoader, DistributedSampler
 
 from training import losses
-from training.config import (ConfigError, TrainingConfig, built_in_config_names, config_from_checkpoint,
-                             load_config)
+from training.config import (BEST_BY, JUNCTION_REACH_M, ConfigError, TrainingConfig, built_in_config_names,
+                             config_from_checkpoint, load_config)
 
 CHECKPOINT_FORMAT = 1
 LOG_TERMS = ("cd_coarse", "cd_dense", "denoise", "repulsion", "skeleton", "gan", "variance", "discriminator",
              "surface", "balance", "interior", "skeleton_radius")
+# Validation figures logged after the training terms (older logs gain the columns, empty).
+LOG_VALIDATION = ("surface_junction_offset_mm", "skeleton_radius_junction_mae_mm")
 LOG_COLUMNS = ("epoch", "stage", "lr", "train_total", "train_cd_dense", "val_cd_l1_x1000", "seconds",
-               *(f"train_{term}" for term in LOG_TERMS if term != "cd_dense"))
+               *(f"train_{term}" for term in LOG_TERMS if term != "cd_dense"), *(f"val_{v}" for v in LOG_VALIDATION))
 
 
 class CheckpointError(ValueError):
@@ -174,18 +177,41 @@ def train_step(run: Run, batch: dict, epoch: int) -> dict[str, float]:
 
 
 @torch.no_grad()
-def validate(run: Run, loader: DataLoader) -> float:
-    """Mean CD-l1 x 1000 of the dense output over a loader (normalised units, as the loss sees it)."""
+def validate(run: Run, loader: DataLoader) -> dict[str, float]:
+    """Means over a loader's samples, by name: the values of BEST_BY (nan where no sample has one).
+
+    cd_l1_x1000: the dense output's CD-l1 in normalised units, as the loss sees it. The junction
+    figures are training.evaluate's, in mm; the skeleton's only where the model has a skeleton.
+    """
+    from training.evaluate import skeleton_radius_errors_mm, surface_offsets_mm
+
     run.model.eval()
-    total, count = 0.0, 0
+    sums: dict[str, list[float]] = {}
+
+    def add(name: str, per_sample: torch.Tensor) -> None:
+        counted = per_sample[~per_sample.isnan()]
+        total = sums.setdefault(name, [0.0, 0])
+        total[0], total[1] = total[0] + float(counted.sum()), total[1] + len(counted)
+
     with torch.no_grad():  # no autograd graph of the forward pass is kept for a backward that never comes
         for batch in loader:
             batch = _to_device(batch, run.device)
-            dense = run.model(batch["partial"])["dense"]
-            total += float(losses.chamfer_l1_per_sample(dense, batch["complete"]).sum())
-            count += len(dense)
-    total, count = _all_reduce_sum(total, count, run.device)
-    return 1000.0 * total / max(count, 1)
+            outputs = run.model(batch["partial"])
+            add("cd_l1_x1000", 1000.0 * losses.chamfer_l1_per_sample(outputs["dense"], batch["complete"]))
+            scale = batch["scale"][:, None]
+            to_metres = lambda points: points * scale[..., None] + batch["center"][:, None, :]  # noqa: E731
+            true_centres_m, true_radii_m = to_metres(batch["skeleton"]), batch["skeleton_radii"] * scale
+            offsets = surface_offsets_mm(to_metres(outputs["dense"]), true_centres_m, true_radii_m)
+            add("surface_junction_offset_mm", offsets["junction_offset_mm"])
+            if run.config.uses_skeleton:
+                errors = skeleton_radius_errors_mm(to_metres(outputs["skeleton"]), outputs["skeleton_radii"] * scale,
+                                                   true_centres_m, true_radii_m)
+                add("skeleton_radius_junction_mae_mm", errors["junction_mae_mm"])
+    means = {}
+    for name, (total, count) in sums.items():
+        total, count = _all_reduce_sum(total, count, run.device)
+        means[name] = total / count if count else math.nan
+    return means
 
 
 def _all_reduce_mean(values: dict[str, float], device: torch.device) -> dict[str, float]:
@@ -362,14 +388,18 @@ def train(config: TrainingConfig, data: Path, out: Path, stage: int = 1, init: P
             bar.update(1)
         bar.close()
         totals = _all_reduce_mean(totals, device)
-        val = validate(run, val_loader)
+        validation = validate(run, val_loader)
+        val = validation[BEST_BY[config.train.best_by]]
+        if math.isnan(val):
+            raise ValueError(f"{data}: [train] best_by = {config.train.best_by!r}, but no validation sample has "
+                             f"points within {JUNCTION_REACH_M} m of the junction to measure it on")
         run.epoch = epoch + 1
         if rank == 0:
             if val < run.best_val:
                 run.best_val = val
                 save_checkpoint(run, out / "best.pt")
             save_checkpoint(run, out / "last.pt")
-            logger.write(epoch, stage, config.train.lr * factor, totals, val, _now() - start)
+            logger.write(epoch, stage, config.train.lr * factor, totals, validation, _now() - start)
     logger.close()
     if _distributed_is_on():
         # Every rank leaves together: a rank that tore its process group down while rank 0 was still
@@ -415,17 +445,21 @@ class _Logger:
         except ImportError:
             self.board = None
 
-    def write(self, epoch, stage, lr, totals, val, seconds) -> None:
+    def write(self, epoch, stage, lr, totals, validation: dict, seconds) -> None:
         if not self.enabled:
             return
         terms = [f"{totals[t]:.6g}" if t in totals else "" for t in LOG_TERMS if t != "cd_dense"]
+        figures = [f"{validation[v]:.6g}" if not math.isnan(validation.get(v, math.nan)) else ""
+                   for v in LOG_VALIDATION]
         with open(self.path, "a", newline="") as f:
             csv.writer(f).writerow([epoch, stage, f"{lr:.6g}", f"{totals.get('total', 0):.6g}",
-                                    f"{totals.get('cd_dense', 0):.6g}", f"{val:.6g}", f"{seconds:.2f}", *terms])
+                                    f"{totals.get('cd_dense', 0):.6g}", f"{validation['cd_l1_x1000']:.6g}",
+                                    f"{seconds:.2f}", *terms, *figures])
         if self.board is not None:
             for k, v in totals.items():
                 self.board.add_scalar(f"train/{k}", v, epoch)
-            self.board.add_scalar("val/cd_l1_x1000", val, epoch)
+            for k, v in validation.items():
+                self.board.add_scalar(f"val/{k}", v, epoch)
 
     def close(self) -> None:
         if self.board is not None:

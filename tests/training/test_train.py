@@ -225,6 +225,33 @@ def test_resume_continues_exactly_where_it_stopped(branch_dataset, tmp_path):
     assert (tmp_path / "split" / "best.pt").exists()
 
 
+def test_validation_junction_figures_are_evaluates_and_best_by_picks_best_pt_by_its_figure(branch_dataset, tmp_path):
+    from torch.utils.data import DataLoader
+
+    from training.evaluate import _batch_records
+    from training.train import read_checkpoint, validate
+
+    config = tiny("joint-gsv", best_by="surface_junction_offset")
+    run = build_run(config, 2, torch.device("cpu"))
+    dataset = BranchDataset(branch_dataset, "train", config.model.input_points, augment=False, seed=0)
+    dataset.fixed_view = 0
+    validation = validate(run, DataLoader(dataset, batch_size=2, collate_fn=collate))
+    with torch.no_grad():
+        records = _batch_records(run.model, collate([dataset[0], dataset[1]]), 0, with_skeleton=True)
+    for name in ("surface_junction_offset_mm", "skeleton_radius_junction_mae_mm"):
+        measured = [r[name] for r in records if r[name] is not None]  # an untrained model may miss the junction
+        assert measured and validation[name] == pytest.approx(np.mean(measured), rel=1e-4), name
+    assert validation["cd_l1_x1000"] > 0
+
+    train(config, branch_dataset, tmp_path / "run", epochs=3, progress=False)
+    rows = list(csv.DictReader(open(tmp_path / "run" / "log.csv")))
+    offsets = [float(r["val_surface_junction_offset_mm"]) for r in rows]
+    assert "val_skeleton_radius_junction_mae_mm" in rows[0]  # empty where no skeleton point matches there
+    best = read_checkpoint(tmp_path / "run" / "best.pt")
+    assert best["best_val"] == pytest.approx(min(offsets), rel=1e-5)
+    assert best["epoch"] == 1 + offsets.index(min(offsets))
+
+
 def test_resume_refuses_a_changed_config_and_names_the_keys(branch_dataset, tmp_path, capsys):
     """--resume keeps the run's own settings, so a different --config is an error, not silently ignored."""
     from training.config import resolve_config_path
