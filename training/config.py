@@ -24,12 +24,6 @@ SURFACE_REACH_RADII = 1.5
 # reads it from the first ten 1 cm samples outside the trunk (its "base" method), and a trunk's
 # radius is a few cm. skeleton_radius_junction_weight's reach, and training.evaluate's junction radii.
 JUNCTION_REACH_M = 0.15
-# [train] best_by: the validation figure (lower is better) that picks best.pt, by the name train.validate
-# gives it. cd_l1: the dense output's CD-l1 (normalised), the published choice. surface_junction_offset:
-# mm the dense points lie off the true surface within JUNCTION_REACH_M of the junction, where the
-# diameter is read. skeleton_radius_junction: mm the skeleton radii there are off (needs a skeleton).
-BEST_BY = {"cd_l1": "cd_l1_x1000", "surface_junction_offset": "surface_junction_offset_mm",
-           "skeleton_radius_junction": "skeleton_radius_junction_mae_mm"}
 
 
 class ConfigError(ValueError):
@@ -59,9 +53,6 @@ class TrainSettings:
     # Validation, the checkpoints and inference push from the start.
     dense_outside_skeleton_from_epoch: int = 0
     fscore_threshold_m: float = 0.01  # in normalised units for validation; evaluate reports metres
-    # One of BEST_BY. The chamfer-best epoch of run 40 read diameters 0.56 mm worse than its last
-    # (docs/training.md, session 30).
-    best_by: str = "cd_l1"
 
 
 @dataclass(frozen=True)
@@ -244,11 +235,6 @@ def config_from_dict(document: dict, source: str, variant: str | None = None) ->
     if train.dense_outside_skeleton_from_epoch and not getattr(model, "dense_outside_skeleton", False):
         raise ConfigError(f"{source}: [train] dense_outside_skeleton_from_epoch needs [model] "
                           "dense_outside_skeleton = true")
-    if train.best_by not in BEST_BY:
-        raise ConfigError(f"{source}: [train] best_by {train.best_by!r} is not one of {', '.join(BEST_BY)}")
-    if train.best_by == "skeleton_radius_junction" and chosen == "adapointr":
-        raise ConfigError(f"{source}: [train] best_by = \"skeleton_radius_junction\" needs a skeleton, "
-                          "which the adapointr variant has not")
     return TrainingConfig(
         source=source, size=str(document.get("size", Path(source).stem)), variant=chosen, model=model, train=train,
         loss=_section(LossSettings, document.get("loss", {}), "loss", source),

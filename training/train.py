@@ -3,8 +3,7 @@
     python -m training.train --config tiny --data DIR --out RUN [--stage 1|2] [--init CKPT] [--resume] [--epochs N]
     torchrun --nproc_per_node 2 -m training.train --config small --data DIR --out RUN
 
-RUN/last.pt is written every epoch, RUN/best.pt when the validation figure [train] best_by names
-(CD-l1 by default) improves, and
+RUN/last.pt is written every epoch, RUN/best.pt when the validation CD-l1 improves, and
 RUN/log.csv always (TensorBoard too when installed). --resume continues from RUN/last.pt
 exactly: data order, augmentation and noise are reseeded from (seed, epoch) at every epoch.
 """
@@ -26,13 +25,15 @@ from torch import nn
 from torch.utils.data import DataLoader, DistributedSampler
 
 from training import losses
-from training.config import (BEST_BY, JUNCTION_REACH_M, ConfigError, TrainingConfig, built_in_config_names,
-                             config_from_checkpoint, load_config)
+from training.config import (ConfigError, TrainingConfig, built_in_config_names, config_from_checkpoint,
+                             load_config)
 
 CHECKPOINT_FORMAT = 1
 LOG_TERMS = ("cd_coarse", "cd_dense", "denoise", "repulsion", "skeleton", "gan", "variance", "discriminator",
              "surface", "balance", "interior", "skeleton_radius")
-# Validation figures logged after the training terms (older logs gain the columns, empty).
+# Validation figures logged after the training terms (older logs gain the columns, empty): where the
+# diameter is read, which the chamfer does not isolate. Neither picked a better epoch than it on run 41
+# (docs/training.md, session 31).
 LOG_VALIDATION = ("surface_junction_offset_mm", "skeleton_radius_junction_mae_mm")
 LOG_COLUMNS = ("epoch", "stage", "lr", "train_total", "train_cd_dense", "val_cd_l1_x1000", "seconds",
                *(f"train_{term}" for term in LOG_TERMS if term != "cd_dense"), *(f"val_{v}" for v in LOG_VALIDATION))
@@ -178,10 +179,11 @@ def train_step(run: Run, batch: dict, epoch: int) -> dict[str, float]:
 
 @torch.no_grad()
 def validate(run: Run, loader: DataLoader) -> dict[str, float]:
-    """Means over a loader's samples, by name: the values of BEST_BY (nan where no sample has one).
+    """Means over a loader's samples, by name (nan where no sample has one): cd_l1_x1000 and LOG_VALIDATION's.
 
-    cd_l1_x1000: the dense output's CD-l1 in normalised units, as the loss sees it. The junction
-    figures are training.evaluate's, in mm; the skeleton's only where the model has a skeleton.
+    cd_l1_x1000: the dense output's CD-l1 in normalised units, as the loss sees it, which picks
+    best.pt. The junction figures are training.evaluate's, in mm; the skeleton's only where the
+    model has a skeleton.
     """
     from training.evaluate import skeleton_radius_errors_mm, surface_offsets_mm
 
@@ -389,10 +391,7 @@ def train(config: TrainingConfig, data: Path, out: Path, stage: int = 1, init: P
         bar.close()
         totals = _all_reduce_mean(totals, device)
         validation = validate(run, val_loader)
-        val = validation[BEST_BY[config.train.best_by]]
-        if math.isnan(val):
-            raise ValueError(f"{data}: [train] best_by = {config.train.best_by!r}, but no validation sample has "
-                             f"points within {JUNCTION_REACH_M} m of the junction to measure it on")
+        val = validation["cd_l1_x1000"]
         run.epoch = epoch + 1
         if rank == 0:
             if val < run.best_val:

@@ -93,12 +93,3 @@ def test_the_built_in_names_are_the_shipped_files_and_the_cli_help_lists_them(ca
         main(["--help"])
     assert "paper, small, small_push, tiny" in " ".join(capsys.readouterr().out.split())
 
-
-def test_best_by_is_one_of_the_validation_figures_and_the_skeletons_needs_a_skeleton(tmp_path):
-    assert load_config("small").train.best_by == "cd_l1"
-    with pytest.raises(ConfigError, match=r"bad\.toml: \[train\] best_by 'diameter' is not one of cd_l1, "):
-        load_config(write(tmp_path / "bad.toml", 'extends = "tiny"\n[train]\nbest_by = "diameter"\n'))
-    radius = write(tmp_path / "radius.toml", 'extends = "tiny"\n[train]\nbest_by = "skeleton_radius_junction"\n')
-    assert load_config(radius).train.best_by == "skeleton_radius_junction"
-    with pytest.raises(ConfigError, match=r"radius\.toml: .*needs a skeleton, which the adapointr variant has not"):
-        load_config(radius, "adapointr")

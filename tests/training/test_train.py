@@ -225,13 +225,13 @@ def test_resume_continues_exactly_where_it_stopped(branch_dataset, tmp_path):
     assert (tmp_path / "split" / "best.pt").exists()
 
 
-def test_validation_junction_figures_are_evaluates_and_best_by_picks_best_pt_by_its_figure(branch_dataset, tmp_path):
+def test_validation_logs_evaluates_junction_figures_and_picks_best_pt_by_the_chamfer(branch_dataset, tmp_path):
     from torch.utils.data import DataLoader
 
     from training.evaluate import _batch_records
     from training.train import read_checkpoint, validate
 
-    config = tiny("joint-gsv", best_by="surface_junction_offset")
+    config = tiny("joint-gsv")
     run = build_run(config, 2, torch.device("cpu"))
     dataset = BranchDataset(branch_dataset, "train", config.model.input_points, augment=False, seed=0)
     dataset.fixed_view = 0
@@ -245,11 +245,12 @@ def test_validation_junction_figures_are_evaluates_and_best_by_picks_best_pt_by_
 
     train(config, branch_dataset, tmp_path / "run", epochs=3, progress=False)
     rows = list(csv.DictReader(open(tmp_path / "run" / "log.csv")))
-    offsets = [float(r["val_surface_junction_offset_mm"]) for r in rows]
+    assert all(float(r["val_surface_junction_offset_mm"]) > 0 for r in rows)
     assert "val_skeleton_radius_junction_mae_mm" in rows[0]  # empty where no skeleton point matches there
+    chamfers = [float(r["val_cd_l1_x1000"]) for r in rows]
     best = read_checkpoint(tmp_path / "run" / "best.pt")
-    assert best["best_val"] == pytest.approx(min(offsets), rel=1e-5)
-    assert best["epoch"] == 1 + offsets.index(min(offsets))
+    assert best["best_val"] == pytest.approx(min(chamfers), rel=1e-5)
+    assert best["epoch"] == 1 + chamfers.index(min(chamfers))
 
 
 def test_resume_refuses_a_changed_config_and_names_the_keys(branch_dataset, tmp_path, capsys):
