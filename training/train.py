@@ -32,8 +32,8 @@ CHECKPOINT_FORMAT = 1
 LOG_TERMS = ("cd_coarse", "cd_dense", "denoise", "repulsion", "skeleton", "gan", "variance", "discriminator",
              "surface", "balance", "interior", "skeleton_radius")
 # Validation figures logged after the training terms (older logs gain the columns, empty): where the
-# diameter is read, which the chamfer does not isolate. Neither picked a better epoch than it on run 41
-# (docs/training.md, session 31).
+# diameter is read, which the chamfer does not isolate. On run 41 neither picked a better epoch than
+# the chamfer (docs/training.md, session 31).
 LOG_VALIDATION = ("surface_junction_offset_mm", "skeleton_radius_junction_mae_mm")
 LOG_COLUMNS = ("epoch", "stage", "lr", "train_total", "train_cd_dense", "val_cd_l1_x1000", "seconds",
                *(f"train_{term}" for term in LOG_TERMS if term != "cd_dense"), *(f"val_{v}" for v in LOG_VALIDATION))

@@ -92,4 +92,3 @@ def test_the_built_in_names_are_the_shipped_files_and_the_cli_help_lists_them(ca
     with pytest.raises(SystemExit):
         main(["--help"])
     assert "paper, small, small_push, tiny" in " ".join(capsys.readouterr().out.split())
-
