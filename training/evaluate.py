@@ -55,11 +55,14 @@ def evaluate(checkpoint: Path, data: Path, split: str, batch_size: int = 8) -> d
             "summary": _means(records), "records": records}
 
 
+def points_in_metres(points: torch.Tensor, batch: dict) -> torch.Tensor:
+    """(B, N, 3) points normalised as the batch's partials -> (B, N, 3) metres: the normalisation inverted."""
+    return points * batch["scale"][:, None, None] + batch["center"][:, None, :]
+
+
 def _batch_records(model, batch: dict, view: int, with_skeleton: bool) -> list[dict]:
     outputs = model(batch["partial"])
-    scale = batch["scale"][:, None, None]
-    center = batch["center"][:, None, :]
-    to_metres = lambda points: points * scale + center  # noqa: E731  the inverse of the partial's normalisation
+    to_metres = lambda points: points_in_metres(points, batch)  # noqa: E731
     dense, complete = to_metres(outputs["dense"]), to_metres(batch["complete"])
     true_skeleton, true_radii = to_metres(batch["skeleton"]), batch["skeleton_radii"] * batch["scale"][:, None]
     metrics = {

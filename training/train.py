@@ -185,7 +185,7 @@ def validate(run: Run, loader: DataLoader) -> dict[str, float]:
     best.pt. The junction figures are training.evaluate's, in mm; the skeleton's only where the
     model has a skeleton.
     """
-    from training.evaluate import skeleton_radius_errors_mm, surface_offsets_mm
+    from training.evaluate import points_in_metres, skeleton_radius_errors_mm, surface_offsets_mm
 
     run.model.eval()
     sums: dict[str, list[float]] = {}
@@ -201,7 +201,7 @@ def validate(run: Run, loader: DataLoader) -> dict[str, float]:
             outputs = run.model(batch["partial"])
             add("cd_l1_x1000", 1000.0 * losses.chamfer_l1_per_sample(outputs["dense"], batch["complete"]))
             scale = batch["scale"][:, None]
-            to_metres = lambda points: points * scale[..., None] + batch["center"][:, None, :]  # noqa: E731
+            to_metres = lambda points: points_in_metres(points, batch)  # noqa: E731
             true_centres_m, true_radii_m = to_metres(batch["skeleton"]), batch["skeleton_radii"] * scale
             offsets = surface_offsets_mm(to_metres(outputs["dense"]), true_centres_m, true_radii_m)
             add("surface_junction_offset_mm", offsets["junction_offset_mm"])
