@@ -7,10 +7,12 @@ import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from headless.ray_engines import caster_factory, resolve_engine
 from headless.scan_dataset import write_tree_samples
 from headless.tree_job import TreeJob, job_key, run_tree_job
 from real2sim.config import BuildConfig
-from real2sim.dataset import DatasetLayout, assign_splits, merge, read_plan, split_lists, write_plan
+from real2sim.dataset import (RAY_ENGINE_RECORD, DatasetLayout, assign_splits, merge, read_plan, split_lists,
+                              write_plan)
 from real2sim.dataset_config import DatasetConfig
 
 
@@ -78,8 +80,11 @@ class DatasetRun:
         return next(name for name, trees in split.items() if tree_id in trees)
 
     def key(self, job: TreeJob) -> str:
-        """Fingerprint of a tree's samples: the tree job and every dataset setting."""
-        text = job_key(job, self.build) + json.dumps(self.parameters(), sort_keys=True, default=str)
+        """Fingerprint of a tree's samples: the tree job, every dataset setting and the ray engine actually used."""
+        # Embree and BVHTree disagree on the sub-rays that graze a silhouette, so the same plan scans
+        # other points where the other engine is installed ("auto"): such a tree is not this run's.
+        parameters = {**self.parameters(), "engine": resolve_engine(self.engine)}
+        text = job_key(job, self.build) + json.dumps(parameters, sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     def is_finished(self, job: TreeJob) -> bool:
@@ -92,14 +97,13 @@ class DatasetRun:
 
     def run_job(self, job: TreeJob, save_blend: bool = False) -> None:
         """Build, sample and scan one tree, writing its samples and then its samples.json."""
-        from headless.ray_engines import caster_factory
-
         split = self.split_of(job.spheres.tree_id)
-        make_caster = caster_factory(self.engine)
+        engine = resolve_engine(self.engine)
+        make_caster = caster_factory(engine)
 
         def scan(built, truths):
             write_tree_samples(built, truths, job.seed, self.build, self.dataset, self.layout, split, make_caster,
-                               extra_record={"dataset_key": self.key(job)})
+                               extra_record={"dataset_key": self.key(job), RAY_ENGINE_RECORD: engine})
 
         run_tree_job(job, self.build, self.layout.root, save_blend=save_blend, after_build=scan)
 

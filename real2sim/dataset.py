@@ -51,6 +51,7 @@ __all__ = [
     "read_layout",
     "pcn_index",
     "merge",
+    "RAY_ENGINE_RECORD",
     "check_dataset",
     "summary_line",
     "main",
@@ -69,6 +70,8 @@ SKELETON_SHAPES = {"centers": (SKELETON_POINTS, 3), "radii": (SKELETON_POINTS,),
 MANIFEST_FILE = "manifest.json"
 PLAN_FILE = "dataset.json"
 SAMPLES_RECORD = "samples.json"
+# A tree's samples.json names the ray caster that scanned it: one dataset is scanned by one engine.
+RAY_ENGINE_RECORD = "ray_engine"
 _RESERVED_NAMES = ("manifest", "dataset")  # <name>.json must not overwrite manifest.json or the plan
 _TEMP_MARK = ".tmp-"  # see real2sim.atomic.temp_path_for
 
@@ -641,6 +644,7 @@ def _check_records_against(records: dict, planned: dict, source_name: str) -> No
                 for t in sorted(set(records) - set(planned))]
     problems += [f"trees/{t}/{SAMPLES_RECORD}: split is {r['split']}, but {source_name} puts tree {t} in {planned[t]}"
                  for t, r in sorted(records.items()) if t in planned and r["split"] != planned[t]]
+    problems += _mixed_engine_problems(records)
     owner = {}
     for t, r in sorted(records.items()):
         for s in r["samples"]:
@@ -649,6 +653,22 @@ def _check_records_against(records: dict, planned: dict, source_name: str) -> No
             owner.setdefault(s, t)
     if problems:
         raise DatasetError("\n".join(problems))
+
+
+def _mixed_engine_problems(records: dict) -> list[str]:
+    """{tree id: samples record} -> a problem per ray engine but the most used one, naming its trees."""
+    trees_by_engine = {}
+    for t, r in sorted(records.items()):
+        if RAY_ENGINE_RECORD in r:  # records written before the engine was recorded name none
+            trees_by_engine.setdefault(str(r[RAY_ENGINE_RECORD]), []).append(t)
+    if len(trees_by_engine) < 2:
+        return []
+    # Embree and BVHTree place other points where sub-rays graze a silhouette, enough to move a
+    # scan's diameter reading by a millimetre: a mixed dataset is not its plan's reproducible one.
+    most = max(trees_by_engine, key=lambda e: (len(trees_by_engine[e]), e))
+    return [f"trees {', '.join(trees)}: scanned with ray engine {engine}, the other {len(trees_by_engine[most])} "
+            f"with {most}; rebuild them where {most} is installed, or every tree with one engine (--engine)"
+            for engine, trees in sorted(trees_by_engine.items()) if engine != most]
 
 
 def merge(layout_root) -> dict:

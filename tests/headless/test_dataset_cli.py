@@ -16,6 +16,7 @@ import pytest
 bpy = pytest.importorskip("bpy")
 pytest.importorskip("embreex")
 
+from headless.ray_engines import resolve_engine  # noqa: E402
 from real2sim.dataset import check_dataset  # noqa: E402
 from real2sim.io_points import read_point_attributes, read_points  # noqa: E402
 from real2sim.polyline import arc_length_m  # noqa: E402
@@ -59,6 +60,9 @@ def test_orchard_dataset_passes_check_and_splits_by_tree(orchard):
             assert trees[sample.rsplit("_b", 1)[0]] == split
     record = json.loads((orchard / "trees" / "tree_000" / "samples.json").read_text())
     assert record["scans"] >= 2 and (orchard / "trees" / "tree_000" / "scans" / "00.ply").exists()
+    # The plan asked for "auto"; each tree says which engine that was on this machine.
+    assert manifest["parameters"]["engine"] == "auto"
+    assert {t["ray_engine"] for t in manifest["trees"]} == {resolve_engine("auto")}
 
 
 def test_partial_views_are_the_branch_seen_by_the_scanner(orchard):

@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import sys
 from types import SimpleNamespace
 
 import pytest
 
 bpy = pytest.importorskip("bpy")
 
+import headless.dataset_run  # noqa: E402
 from headless.dataset_run import DatasetRun, PlanMismatchError, layout_for  # noqa: E402
+from headless.ray_engines import resolve_engine  # noqa: E402
 from headless.generate import parse_arguments  # noqa: E402
 from real2sim.config import BuildConfig  # noqa: E402
 from real2sim.dataset import assign_splits, split_lists  # noqa: E402
@@ -21,9 +24,9 @@ def jobs_of(count: int) -> list:
     return [SimpleNamespace(spheres=SimpleNamespace(tree_id=f"tree_{k:03d}")) for k in range(count)]
 
 
-def dataset_run(root, held_out_from_first=None) -> DatasetRun:
+def dataset_run(root, held_out_from_first=None, engine="auto") -> DatasetRun:
     config = DatasetConfig(views=2)
-    return DatasetRun(layout_for(root, None, config), BuildConfig(), config, 100, "auto", held_out_from_first)
+    return DatasetRun(layout_for(root, None, config), BuildConfig(), config, 100, engine, held_out_from_first)
 
 
 def test_later_trees_all_train_and_the_first_keep_the_smaller_datasets_split(tmp_path):
@@ -78,3 +81,18 @@ def test_a_dataset_grows_in_place_when_the_run_only_adds_training_trees(tmp_path
         dataset_run(tmp_path, 16).start(jobs_of(30))
     with pytest.raises(PlanMismatchError, match="other split"):  # nor is holding out other trees
         dataset_run(tmp_path).start(jobs_of(40))
+
+
+def test_a_tree_scanned_by_another_ray_engine_is_not_this_runs(tmp_path, monkeypatch):
+    monkeypatch.setattr(headless.dataset_run, "job_key", lambda job, build: "one tree job")
+    job = jobs_of(1)[0]
+    here = resolve_engine("auto")
+    other = {"embree": "bvhtree", "bvhtree": "embree"}[here]
+    assert dataset_run(tmp_path).key(job) == dataset_run(tmp_path, engine=here).key(job)
+    assert dataset_run(tmp_path).key(job) != dataset_run(tmp_path, engine=other).key(job)
+    for name in ("embreex", "embreex.mesh_construction", "embreex.rtcore_scene"):
+        monkeypatch.setitem(sys.modules, name, None)  # a machine without embree: "auto" is the BVHTree there
+    assert resolve_engine("auto") == "bvhtree"
+    assert dataset_run(tmp_path).key(job) == dataset_run(tmp_path, engine="bvhtree").key(job)
+    with pytest.raises(ValueError, match="unknown ray-casting engine 'optix'"):
+        resolve_engine("optix")

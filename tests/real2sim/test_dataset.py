@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from real2sim.dataset import (
+    RAY_ENGINE_RECORD,
     DatasetError,
     DatasetLayout,
     assign_splits,
@@ -245,6 +246,26 @@ def test_merge_refuses_records_that_disagree_with_the_plan(copy):
     record_path.write_text(json.dumps(record))
     with pytest.raises(DatasetError, match="t1"):
         merge(copy)
+
+
+def _record_engines(root: Path, engines: dict) -> None:
+    for tree, engine in engines.items():
+        path = root / "trees" / tree / "samples.json"
+        path.write_text(json.dumps({**json.loads(path.read_text()), RAY_ENGINE_RECORD: engine}))
+
+
+def test_merge_keeps_one_ray_engine_per_tree_and_refuses_a_mix_naming_the_fewer(copy):
+    _record_engines(copy, {"t0": "embree", "t1": "embree", "t2": "embree"})  # t3's record predates the field
+    merge(copy)
+    assert {t["tree_id"]: t.get(RAY_ENGINE_RECORD) for t in _manifest(copy)["trees"]} == {
+        "t0": "embree", "t1": "embree", "t2": "embree", "t3": None}
+    before = (copy / "manifest.json").read_bytes()
+    _record_engines(copy, {"t1": "bvhtree", "t3": "bvhtree"})
+    with pytest.raises(DatasetError) as refused:
+        merge(copy)
+    assert str(refused.value) == ("trees t1, t3: scanned with ray engine bvhtree, the other 2 with embree; rebuild "
+                                  "them where embree is installed, or every tree with one engine (--engine)")
+    assert (copy / "manifest.json").read_bytes() == before
 
 
 def test_merge_checks_the_existing_manifest(copy):
