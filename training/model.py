@@ -603,9 +603,11 @@ class SkeletonHead(nn.Module):
 
     skeleton_j = sum_i w_ij p_i (a convex combination, so inside the coarse hull);
     base radius_j = sum_i w_ij min_l |p_i - skeleton_l| (non-negative); with config.skeleton_radius_head
-    the radius is base_j exp(c_j), c_j from the skeleton point's own feature sum_i w_ij q_i and
-    log base_j (and, with config.skeleton_radius_scan_neighbours = k, the log distances to its k nearest
-    scan points), all detached.
+    the radius is base_j exp(c_j), c_j from the skeleton point's own feature sum_i w_ij q_i, the global
+    feature, its place and log base_j (and, with config.skeleton_radius_scan_neighbours = k, the log
+    distances to its k nearest scan points). The weights, place and base are detached, so the radius
+    loss moves neither the centres nor the published radius; through q and the global feature it does
+    train the skeleton decoder and the encoder.
     """
 
     # Only a guard against overflow on scans unlike the training data: a bound that training can reach
