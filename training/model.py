@@ -105,7 +105,8 @@ class ModelConfig:
     # thick wherever the coarse points are loose (docs/training.md, session 23). True: a head per skeleton
     # point scales that radius by exp(c) from its own feature and the radius itself. The published radius
     # is still trained by the published losses (training also returns it as skeleton_base_radii); the
-    # head, which sees it detached, by loss.skeleton_radius, so that term does not move the skeleton.
+    # head, which sees it detached, by loss.skeleton_radius, so that term has no gradient in the centres
+    # (it does train the skeleton decoder, whose features the head reads; SkeletonHead).
     skeleton_radius_head: bool = False
     # 0: the radius head sees its skeleton point's pooled feature, place and published radius. k > 0: also
     # the log distances to the k nearest input (scan) points, nearest first: where the branch was scanned,
@@ -606,8 +607,8 @@ class SkeletonHead(nn.Module):
     the radius is base_j exp(c_j), c_j from the skeleton point's own feature sum_i w_ij q_i, the global
     feature, its place and log base_j (and, with config.skeleton_radius_scan_neighbours = k, the log
     distances to its k nearest scan points). The weights, place and base are detached, so the radius
-    loss moves neither the centres nor the published radius; through q and the global feature it does
-    train the skeleton decoder and the encoder.
+    loss's gradient reaches neither the centres nor the published radius directly; through q and the
+    global feature it reaches the skeleton decoder and the encoder, which the centres depend on too.
     """
 
     # Only a guard against overflow on scans unlike the training data: a bound that training can reach

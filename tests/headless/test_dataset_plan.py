@@ -11,8 +11,8 @@ bpy = pytest.importorskip("bpy")
 
 import headless.dataset_run  # noqa: E402
 from headless.dataset_run import DatasetRun, PlanMismatchError, layout_for  # noqa: E402
-from headless.ray_engines import resolve_engine  # noqa: E402
 from headless.generate import parse_arguments  # noqa: E402
+from headless.ray_engines import resolve_engine  # noqa: E402
 from real2sim.config import BuildConfig  # noqa: E402
 from real2sim.dataset import assign_splits, split_lists  # noqa: E402
 from real2sim.dataset_config import DatasetConfig  # noqa: E402
