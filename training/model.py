@@ -113,6 +113,12 @@ class ModelConfig:
     # the one direct sight of its surface (the coarse points behind the published radius are generated).
     # Needs skeleton_radius_head. Measured (docs/training.md, run 33): the same diameters, radii further off.
     skeleton_radius_scan_neighbours: int = 0
+    # 0: off. k > 0: the radius head also sees the log square roots of the covariance eigenvalues of its
+    # skeleton point's k nearest input points: along a branch one follows the axis and two the cross-
+    # section, growing with the radius, with no centre needed. On 20 unseen trees the cross-section's
+    # follow the true base radius (log correlation 0.75 at k = 64) better than the radii of a head trained
+    # without them (0.42, with thick bases read thin; docs/training.md, session 33). Needs skeleton_radius_head.
+    skeleton_radius_scan_spread: int = 0
     skeleton: bool = True
     denoise_queries: int = 64
     denoise_noise_std: float = 0.01  # AdaPoinTr's jitter on unit-sphere coordinates
@@ -154,6 +160,11 @@ class ModelConfig:
         if not 0 <= self.skeleton_radius_scan_neighbours <= self.input_points:
             problems.append(f"skeleton_radius_scan_neighbours {self.skeleton_radius_scan_neighbours} must be in "
                             f"0..input_points {self.input_points}")
+        if self.skeleton_radius_scan_spread and not self.skeleton_radius_head:
+            problems.append("skeleton_radius_scan_spread needs the radius head (skeleton_radius_head = true)")
+        if self.skeleton_radius_scan_spread and not 3 <= self.skeleton_radius_scan_spread <= self.input_points:
+            problems.append(f"skeleton_radius_scan_spread {self.skeleton_radius_scan_spread} must be 0 or in "
+                            f"3..input_points {self.input_points} (a covariance of fewer points is flat)")
         if not 0 < self.queries <= self.coarse_points + self.fps_queries:
             problems.append(f"queries {self.queries} must be in 1..coarse_points + fps_queries")
         if self.generated_points <= 0 or self.generated_points % self.queries:
@@ -599,6 +610,16 @@ def scan_log_distances(centres: torch.Tensor, scan: torch.Tensor, k: int) -> tor
     return 0.5 * square.clamp_min(1e-12).log()
 
 
+# Below this (squared normalised units; 1e-4 of the unit sphere, a few hundredths of a mm) a spread is noise.
+SCAN_SPREAD_FLOOR = 1e-8
+
+
+def scan_log_spread(centres: torch.Tensor, scan: torch.Tensor, k: int) -> torch.Tensor:
+    """(B, K, 3) centres, (B, N, 3) scan -> (B, K, 3) log sqrt of their k nearest scan points' covariance eigenvalues."""
+    eigenvalues = ops.neighbourhood_eigenvalues(centres, scan, k)
+    return 0.5 * eigenvalues.clamp_min(SCAN_SPREAD_FLOOR).log()
+
+
 class SkeletonHead(nn.Module):
     """Point2Skeleton: K softmax weights over the Q coarse points give skeleton points and radii.
 
@@ -606,7 +627,8 @@ class SkeletonHead(nn.Module):
     base radius_j = sum_i w_ij min_l |p_i - skeleton_l| (non-negative); with config.skeleton_radius_head
     the radius is base_j exp(c_j), c_j from the skeleton point's own feature sum_i w_ij q_i, the global
     feature, its place and log base_j (and, with config.skeleton_radius_scan_neighbours = k, the log
-    distances to its k nearest scan points). The weights, place and base are detached, so the radius
+    distances to its k nearest scan points; with config.skeleton_radius_scan_spread = k, the log spread
+    of its k nearest scan points, scan_log_spread). The weights, place and base are detached, so the radius
     loss's gradient reaches neither the centres nor the published radius directly; through q and the
     global feature it reaches the skeleton decoder and the encoder, which the centres depend on too.
     """
@@ -620,8 +642,10 @@ class SkeletonHead(nn.Module):
         self.net = mlp([config.global_dim + config.encoder_dim + 3, *config.skeleton_hidden, config.skeleton_points])
         self.radius_scale = None
         self.scan_neighbours = config.skeleton_radius_scan_neighbours
+        self.scan_spread = config.skeleton_radius_scan_spread
         if config.skeleton_radius_head:
-            features = config.global_dim + config.encoder_dim + 4 + self.scan_neighbours
+            spread_features = 3 if self.scan_spread else 0
+            features = config.global_dim + config.encoder_dim + 4 + self.scan_neighbours + spread_features
             self.radius_scale = mlp([features, *config.skeleton_hidden, 1])
             # Zero at the start, so the head begins as the published radius.
             nn.init.zeros_(self.radius_scale[-1].weight)
@@ -630,7 +654,8 @@ class SkeletonHead(nn.Module):
     def forward(self, global_feature, q, xyz, partial):
         """(B, G), q (B, Q, D), xyz (B, Q, 3) -> skeleton (B, K, 3), radii (B, K), weights (B, Q, K), base radii (B, K).
 
-        partial (B, N, 3), the input scan, is read only with config.skeleton_radius_scan_neighbours.
+        partial (B, N, 3), the input scan, is read only with config.skeleton_radius_scan_neighbours or
+        config.skeleton_radius_scan_spread.
         """
         expanded = global_feature.unsqueeze(1).expand(-1, q.shape[1], -1)
         weights = self.net(torch.cat([expanded, q, xyz], dim=-1)).softmax(dim=1)
@@ -652,6 +677,8 @@ class SkeletonHead(nn.Module):
         features = [expanded, pooled, skeleton, log_base]
         if self.scan_neighbours:
             features.append(scan_log_distances(skeleton, partial.detach(), self.scan_neighbours))
+        if self.scan_spread:
+            features.append(scan_log_spread(skeleton, partial.detach(), self.scan_spread))
         log_scale = self.radius_scale(torch.cat(features, dim=-1)).squeeze(-1)
         return torch.exp(log_scale.clamp(-self.RADIUS_SCALE_LOG_LIMIT, self.RADIUS_SCALE_LOG_LIMIT))
 

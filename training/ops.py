@@ -50,9 +50,11 @@ __all__ = [
     "knn",
     "knn_index",
     "nearest_neighbour",
+    "neighbourhood_eigenvalues",
     "push_out_of_tube",
     "square_distances",
     "surface_offsets",
+    "symmetric_eigenvalues_3x3",
 ]
 
 # Rows of the distance matrix (summed over the batch) that the chunked searches hold at
@@ -410,6 +412,46 @@ def arc_length_from_first(points: Tensor) -> Tensor:
     _check_cloud("points", points)
     steps = (points[:, 1:] - points[:, :-1]).norm(dim=-1)
     return torch.cat([steps.new_zeros(steps.shape[0], 1), steps.cumsum(1)], dim=1)
+
+
+def symmetric_eigenvalues_3x3(matrix: Tensor) -> Tensor:
+    """(..., 3, 3) symmetric matrices (the upper triangle is read) -> (..., 3) their eigenvalues, largest first.
+
+    The trigonometric roots of the characteristic cubic: ONNX opset 17 has no eigen-solver, and
+    this is arithmetic, acos and cos. An isotropic matrix (all three equal) is exact.
+    """
+    if matrix.shape[-2:] != (3, 3):
+        raise ValueError(f"matrix must be (..., 3, 3), got {tuple(matrix.shape)}")
+    a = matrix
+    q = (a[..., 0, 0] + a[..., 1, 1] + a[..., 2, 2]) / 3.0
+    off = a[..., 0, 1] ** 2 + a[..., 0, 2] ** 2 + a[..., 1, 2] ** 2
+    spread = (a[..., 0, 0] - q) ** 2 + (a[..., 1, 1] - q) ** 2 + (a[..., 2, 2] - q) ** 2 + 2.0 * off
+    p = _safe_sqrt(spread / 6.0)
+    safe_p = torch.where(p > 0, p, torch.ones_like(p))
+    # B = (A - qI) / p, whose Frobenius norm^2 is 6, so its determinant's rounding stays small.
+    b00, b11, b22 = ((a[..., i, i] - q) / safe_p for i in range(3))
+    b01, b02, b12 = (a[..., i, j] / safe_p for i, j in ((0, 1), (0, 2), (1, 2)))
+    det = b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02)
+    phi = torch.acos((det / 2.0).clamp(-1.0, 1.0)) / 3.0
+    largest = q + 2.0 * p * torch.cos(phi)
+    smallest = q + 2.0 * p * torch.cos(phi + 2.0 * np.pi / 3.0)
+    return torch.stack([largest, 3.0 * q - largest - smallest, smallest], dim=-1)
+
+
+def neighbourhood_eigenvalues(query: Tensor, reference: Tensor, k: int) -> Tensor:
+    """(B, M, 3) query, (B, N, 3) reference -> (B, M, 3) covariance eigenvalues of its k nearest, largest first.
+
+    The population covariance of the k nearest reference points (squared units of the points).
+    On a branch the first follows its axis and the other two its cross-section, whose square
+    roots grow with the radius wherever the points are: a radius cue that needs no centre.
+    The search is :func:`knn` (brute force), so this traces into an ONNX graph.
+    """
+    _check_pair(query, reference, ("query", "reference"))
+    _, index = knn(query, reference, k)
+    neighbours = gather_neighbours(reference, index)  # (B, M, k, 3)
+    rel = neighbours - neighbours.mean(dim=2, keepdim=True)
+    covariance = rel.transpose(2, 3) @ rel / k
+    return symmetric_eigenvalues_3x3(covariance).clamp_min(0.0)
 
 
 def _check_tube(points: Tensor, centres: Tensor, radii: Tensor) -> None:

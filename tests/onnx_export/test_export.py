@@ -119,9 +119,9 @@ def test_parity_with_a_model_option(tmp_path, option):
     assert matched < PARITY, (plain, matched)
 
 
-@pytest.mark.parametrize("scan_neighbours", [0, 8])
-def test_parity_with_a_skeleton_radius_head_that_has_learned(tmp_path, scan_neighbours):
-    config = _tiny_with(tmp_path, "skeleton_radius_head", skeleton_radius_scan_neighbours=scan_neighbours)
+@pytest.mark.parametrize("scan_input", [{}, {"skeleton_radius_scan_neighbours": 8}, {"skeleton_radius_scan_spread": 16}])
+def test_parity_with_a_skeleton_radius_head_that_has_learned(tmp_path, scan_input):
+    config = _tiny_with(tmp_path, "skeleton_radius_head", **scan_input)
     checkpoint, path = export_random_model(tmp_path, str(config))
     state = torch.load(checkpoint, weights_only=True)
     head = sorted(k for k in state["model"] if k.startswith("skeleton_head.radius_scale.") and k.endswith(".weight"))

@@ -16,6 +16,7 @@ from training.model import (  # noqa: E402
     PointDiscriminator,
     count_parameters,
     scan_log_distances,
+    scan_log_spread,
 )
 
 TINY = ModelConfig.tiny()
@@ -291,19 +292,21 @@ def test_dense_outside_skeleton_gradient_modes():
     assert (full_dense - plain_dense).abs().amax() > 0.01
 
 
-def _with_radius_head(seed: int = 0, scan_neighbours: int = 0) -> tuple[BranchCompletionModel, BranchCompletionModel]:
-    """(tiny model with the radius head, the same weights without it), both in eval mode."""
+SCAN_INPUTS = [{}, {"skeleton_radius_scan_neighbours": 8}, {"skeleton_radius_scan_spread": 16}]
+
+
+def _with_radius_head(seed: int = 0, **scan_input) -> tuple[BranchCompletionModel, BranchCompletionModel]:
+    """(tiny model with the radius head and any scan_input options, the same weights without it), in eval mode."""
     plain = _model(TINY, seed).eval()
-    headed = _model(ModelConfig.tiny(skeleton_radius_head=True, skeleton_radius_scan_neighbours=scan_neighbours),
-                    seed).eval()
+    headed = _model(ModelConfig.tiny(skeleton_radius_head=True, **scan_input), seed).eval()
     missing = headed.load_state_dict(plain.state_dict(), strict=False).missing_keys
     assert missing and all(k.startswith("skeleton_head.radius_scale.") for k in missing)
     return headed, plain
 
 
-@pytest.mark.parametrize("scan_neighbours", [0, 8])
-def test_skeleton_radius_head_starts_as_the_published_radii_and_cannot_overflow(scan_neighbours):
-    headed, plain = _with_radius_head(scan_neighbours=scan_neighbours)
+@pytest.mark.parametrize("scan_input", SCAN_INPUTS)
+def test_skeleton_radius_head_starts_as_the_published_radii_and_cannot_overflow(scan_input):
+    headed, plain = _with_radius_head(**scan_input)
     partial = _cloud(2, TINY.input_points)
     with torch.no_grad():
         base, out = plain(partial), headed(partial)
@@ -329,19 +332,33 @@ def test_scan_log_distances_match_brute_force():
     assert torch.isfinite(on_a_scan_point).all()  # a centre on a scan point: log of the clamp, not -inf
 
 
-def test_skeleton_radius_head_sees_the_scan_only_with_scan_neighbours():
+def test_scan_log_spread_is_the_log_sqrt_of_the_neighbourhood_eigenvalues():
+    centres, scan = _cloud(2, 7, seed=1), _cloud(2, 50, seed=2)
+    got = scan_log_spread(centres, scan, 12).numpy()
+    c, p = centres.double().numpy(), scan.double().numpy()
+    for b in range(2):
+        for j in range(7):
+            near = p[b][np.argsort(((p[b] - c[b, j]) ** 2).sum(-1))[:12]]
+            eigenvalues = np.linalg.eigvalsh(np.cov(near.T, bias=True))[::-1]
+            np.testing.assert_allclose(got[b, j], 0.5 * np.log(eigenvalues), atol=2e-3)
+    flat = scan.clone()
+    flat[..., 2] = 0.0  # a plane: its third spread is the floor, not log 0
+    assert torch.isfinite(scan_log_spread(centres, flat, 12)).all()
+
+
+@pytest.mark.parametrize("scan_input", SCAN_INPUTS)
+def test_skeleton_radius_head_sees_the_scan_only_with_a_scan_input(scan_input):
     partial = _cloud(2, TINY.input_points)
     moved = partial.clone()
     moved[:, :, :2] *= 1.5  # the scanned surface 1.5x further from the branch axis
-    for scan_neighbours in (0, 8):
-        headed, _ = _with_radius_head(scan_neighbours=scan_neighbours)
-        head = headed.skeleton_head
-        with torch.no_grad():
-            head.radius_scale[-1].weight.normal_(0.0, 0.5, generator=torch.Generator().manual_seed(0))
-            global_feature, q = torch.randn(2, TINY.global_dim), torch.randn(2, 24, TINY.encoder_dim)
-            xyz = partial[:, :24]
-            radii = [head(global_feature, q, xyz, scan)[1] for scan in (partial, moved)]
-        assert torch.equal(radii[0], radii[1]) == (scan_neighbours == 0)
+    headed, _ = _with_radius_head(**scan_input)
+    head = headed.skeleton_head
+    with torch.no_grad():
+        head.radius_scale[-1].weight.normal_(0.0, 0.5, generator=torch.Generator().manual_seed(0))
+        global_feature, q = torch.randn(2, TINY.global_dim), torch.randn(2, 24, TINY.encoder_dim)
+        xyz = partial[:, :24]
+        radii = [head(global_feature, q, xyz, scan)[1] for scan in (partial, moved)]
+    assert torch.equal(radii[0], radii[1]) == (not scan_input)
 
 
 def test_radius_loss_trains_the_radius_head_not_where_the_skeleton_points_sit():
@@ -373,6 +390,10 @@ def test_config_validation_and_round_trip():
         ModelConfig.tiny(skeleton_radius_scan_neighbours=8)
     with pytest.raises(ValueError, match="must be in 0..input_points"):
         ModelConfig.tiny(skeleton_radius_head=True, skeleton_radius_scan_neighbours=-1)
+    with pytest.raises(ValueError, match="scan_spread needs the radius head"):
+        ModelConfig.tiny(skeleton_radius_scan_spread=16)
+    with pytest.raises(ValueError, match="must be 0 or in 3..input_points"):
+        ModelConfig.tiny(skeleton_radius_head=True, skeleton_radius_scan_spread=2)
     paper = ModelConfig.paper()
     assert paper.dense_per_query == 32
     as_json_like = {k: list(v) if isinstance(v, tuple) else v for k, v in paper.to_dict().items()}

@@ -580,3 +580,56 @@ def test_push_out_of_tube_puts_a_filled_cylinder_on_its_surface_and_trains_the_r
 def test_push_out_of_tube_rejects_mismatched_radii():
     with pytest.raises(ValueError, match="radii must be"):
         ops.push_out_of_tube(torch.zeros(1, 5, 3), torch.rand(1, 4, 3), torch.ones(1, 3))
+
+
+# ---- covariance eigenvalues --------------------------------------------------------
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_symmetric_eigenvalues_3x3_match_numpy(dtype):
+    rng = np.random.default_rng(0)
+    spread = rng.normal(size=(200, 6, 3)) * rng.random((200, 1, 3)) * 3.0  # anisotropic, some near-flat
+    matrices = np.einsum("nki,nkj->nij", spread, spread) / 6.0
+    rotation, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    special = np.stack([np.eye(3) * 2.0, np.diag([1.0, 0.0, 0.0]), rotation @ np.diag([4.0, 1.0, 1.0]) @ rotation.T,
+                        rotation @ np.diag([3.0, 3.0, 0.5]) @ rotation.T, np.zeros((3, 3))])  # repeated roots
+    matrices = np.concatenate([matrices, special])
+    got = ops.symmetric_eigenvalues_3x3(torch.from_numpy(matrices).to(dtype)).double().numpy()
+    want = np.linalg.eigvalsh(matrices)[:, ::-1]
+    scale = np.abs(want).max(axis=1, keepdims=True)
+    atol = 1e-3 if dtype == torch.float32 else 1e-7  # relative to each matrix's largest; repeated roots cost sqrt(eps)
+    assert np.all(np.abs(got - want) <= atol * np.maximum(scale, 1e-12))
+    assert np.all(np.diff(got, axis=1) <= atol * scale)  # largest first
+
+
+def test_symmetric_eigenvalues_3x3_rejects_other_shapes():
+    with pytest.raises(ValueError, match=r"\(\.\.\., 3, 3\)"):
+        ops.symmetric_eigenvalues_3x3(torch.zeros(2, 3, 2))
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_neighbourhood_eigenvalues_match_numpy(dtype):
+    rng = np.random.default_rng(3)
+    query, reference = cloud(rng, 2, 9, dtype), cloud(rng, 2, 80, dtype)
+    got = ops.neighbourhood_eigenvalues(query, reference, 10).double().numpy()
+    q, r = query.double().numpy(), reference.double().numpy()
+    nearest = np.argsort(np_sqdist(q, r), axis=-1)[..., :10]
+    for b in range(2):
+        for m in range(9):
+            want = np.linalg.eigvalsh(np.cov(r[b, nearest[b, m]].T, bias=True))[::-1]
+            np.testing.assert_allclose(got[b, m], want, atol=1e-5 if dtype == torch.float32 else 1e-10)
+
+
+def test_neighbourhood_eigenvalues_of_a_scanned_half_cylinder_grow_with_its_radius():
+    # The scanned half of a branch (180 degrees of arc, 20 cm long), queried near its axis with a
+    # neighbourhood longer than its diameter: the two cross-section spreads are r sqrt(1/2) across the
+    # arc and r sqrt(1/2 - 4/pi^2) in depth, whatever the radius. (Shorter neighbourhoods swap the
+    # order of the axis and the cross-section; the radius head sees all three.)
+    rng = np.random.default_rng(1)
+    angle, along = rng.uniform(0.0, np.pi, 8000), rng.uniform(-0.1, 0.1, 8000)
+    for radius in (0.004, 0.008, 0.012):
+        surface = np.stack([radius * np.cos(angle), radius * np.sin(angle), along], axis=1)
+        query = torch.tensor([[[0.0, 0.0, 0.0], [0.0, radius / 3, 0.03]]])
+        eigenvalues = ops.neighbourhood_eigenvalues(query, torch.from_numpy(surface[None]), 2400)[0].numpy()
+        across, depth = np.sqrt(eigenvalues[:, 1]), np.sqrt(eigenvalues[:, 2])
+        np.testing.assert_allclose(across, radius * np.sqrt(0.5), rtol=0.05)
+        np.testing.assert_allclose(depth, radius * np.sqrt(0.5 - 4.0 / np.pi ** 2), rtol=0.05)
