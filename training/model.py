@@ -117,9 +117,9 @@ class ModelConfig:
     # skeleton point's k nearest input points: along a branch one follows the axis and two the cross-
     # section, growing with the radius, with no centre needed. On 20 unseen trees the cross-section's
     # follow the true base radius (log correlation 0.75 at k = 64) better than the radii of a head trained
-    # without them (0.42, with thick bases read thin). Measured (docs/training.md, run 43): a head trained
-    # with them reads base radii no closer (0.35, on training trees too; the radius loss spends the cue on
-    # the many thin centres) and the same diameters with worse angles. Needs skeleton_radius_head.
+    # without them (0.42), though they too flatten from 20 mm. Measured (docs/training.md, run 43): a head
+    # trained with them reads base radii no closer (0.35, on training trees too) and the same diameters
+    # with worse angles. Needs skeleton_radius_head.
     skeleton_radius_scan_spread: int = 0
     skeleton: bool = True
     denoise_queries: int = 64
