@@ -115,7 +115,7 @@ class ModelConfig:
     skeleton_radius_scan_neighbours: int = 0
     # 0: off. k > 0: the radius head also sees the log square roots of the covariance eigenvalues of its
     # skeleton point's k nearest input points: along a branch one follows the axis and two the cross-
-    # section, growing with the radius, with no centre needed. On 20 unseen trees the cross-section's
+    # section, growing with the radius, with no centre needed (ops.neighbourhood_eigenvalues). On 20 unseen trees the cross-section's
     # follow the true base radius (log correlation 0.75 at k = 64) better than the radii of a head trained
     # without them (0.42), though they too flatten from 20 mm. Measured (docs/training.md, run 43): a head
     # trained with them reads base radii no closer (0.35, on training trees too) and the same diameters

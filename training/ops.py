@@ -442,8 +442,9 @@ def neighbourhood_eigenvalues(query: Tensor, reference: Tensor, k: int) -> Tenso
     """(B, M, 3) query, (B, N, 3) reference -> (B, M, 3) covariance eigenvalues of its k nearest, largest first.
 
     The population covariance of the k nearest reference points (squared units of the points).
-    On a branch the first follows its axis and the other two its cross-section, whose square
-    roots grow with the radius wherever the points are: a radius cue that needs no centre.
+    On a branch, where the neighbourhood is longer than the diameter, the first follows its axis
+    and the other two its cross-section, whose square roots grow with the radius: a radius cue
+    that needs no centre (a shorter neighbourhood swaps the axis and the cross-section).
     The search is :func:`knn` (brute force), so this traces into an ONNX graph.
     """
     _check_pair(query, reference, ("query", "reference"))
