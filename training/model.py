@@ -114,12 +114,12 @@ class ModelConfig:
     # Needs skeleton_radius_head. Measured (docs/training.md, run 33): the same diameters, radii further off.
     skeleton_radius_scan_neighbours: int = 0
     # 0: off. k > 0: the radius head also sees the log square roots of the covariance eigenvalues of its
-    # skeleton point's k nearest input points: along a branch one follows the axis and two the cross-
-    # section, growing with the radius, with no centre needed (ops.neighbourhood_eigenvalues). On 20 unseen trees the cross-section's
-    # follow the true base radius (log correlation 0.75 at k = 64) better than the radii of a head trained
-    # without them (0.42), though they too flatten from 20 mm. Measured (docs/training.md, run 43): a head
-    # trained with them reads base radii no closer (0.35, on training trees too) and the same diameters
-    # with worse angles. Needs skeleton_radius_head.
+    # skeleton point's k nearest input points (ops.neighbourhood_eigenvalues): along a branch one follows
+    # the axis and two the cross-section, growing with the radius, with no centre needed. On 20 unseen
+    # trees the cross-section's follow the true base radius (log correlation 0.75 at k = 64) better than
+    # the radii of a head trained without them (0.42), though they too flatten from 20 mm. Measured
+    # (docs/training.md, run 43): a head trained with them reads base radii no closer (0.35, on training
+    # trees too) and the same diameters with worse angles. Needs skeleton_radius_head.
     skeleton_radius_scan_spread: int = 0
     skeleton: bool = True
     denoise_queries: int = 64
@@ -617,7 +617,10 @@ SCAN_SPREAD_FLOOR = 1e-8
 
 
 def scan_log_spread(centres: torch.Tensor, scan: torch.Tensor, k: int) -> torch.Tensor:
-    """(B, K, 3) centres, (B, N, 3) scan -> (B, K, 3) log sqrt of their k nearest scan points' covariance eigenvalues."""
+    """(B, K, 3) centres, (B, N, 3) scan -> (B, K, 3) log sqrt of their k nearest scan points' covariance eigenvalues.
+
+    The eigenvalues are floored at SCAN_SPREAD_FLOOR, so a flat or single-point neighbourhood stays finite.
+    """
     eigenvalues = ops.neighbourhood_eigenvalues(centres, scan, k)
     return 0.5 * eigenvalues.clamp_min(SCAN_SPREAD_FLOOR).log()
 

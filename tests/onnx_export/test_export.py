@@ -119,7 +119,8 @@ def test_parity_with_a_model_option(tmp_path, option):
     assert matched < PARITY, (plain, matched)
 
 
-@pytest.mark.parametrize("scan_input", [{}, {"skeleton_radius_scan_neighbours": 8}, {"skeleton_radius_scan_spread": 16}])
+@pytest.mark.parametrize("scan_input", [{}, {"skeleton_radius_scan_neighbours": 8},
+                                        {"skeleton_radius_scan_spread": 16}])
 def test_parity_with_a_skeleton_radius_head_that_has_learned(tmp_path, scan_input):
     config = _tiny_with(tmp_path, "skeleton_radius_head", **scan_input)
     checkpoint, path = export_random_model(tmp_path, str(config))
