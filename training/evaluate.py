@@ -10,9 +10,10 @@ true axis) lie from its true surface, as a mean absolute and a mean signed value
 the completion reads the branch thin); null for a view with no point near the axis. The same
 for the partial (the model's 2048 input points) says whether the completion's surface is better
 than the scan's. Each skeleton radius is compared with its nearest true centre's, as an absolute
-and a signed mean in mm. Both are also reported over the first JUNCTION_REACH_M of the true axis
-from the junction only (junction_ in their names; null where nothing lies there): the stretch the
-diameter is read from.
+and a signed mean in mm, and each skeleton centre's distance from the true axis is averaged in mm
+(skeleton_axis_offset_mm). All three are also reported over the first JUNCTION_REACH_M of the true
+axis from the junction only (junction_ in their names; null where nothing lies there): the stretch
+the diameter is read from.
 """
 
 from __future__ import annotations
@@ -79,6 +80,8 @@ def _batch_records(model, batch: dict, view: int, with_skeleton: bool) -> list[d
         metrics["skeleton_cd_l1_x1000"] = 1000 * ops.chamfer_distance(skeleton, true_skeleton, norm="l1")
         metrics.update({f"skeleton_radius_{key}": value for key, value in
                         skeleton_radius_errors_mm(skeleton, radii, true_skeleton, true_radii).items()})
+        metrics.update({f"skeleton_{key}": value for key, value in
+                        skeleton_axis_offsets_mm(skeleton, true_skeleton).items()})
     value = lambda v: None if math.isnan(v) else v  # noqa: E731
     return [{"sample_id": batch["sample_id"][i], "view": view, **{k: value(float(v[i])) for k, v in metrics.items()}}
             for i in range(len(dense))]
@@ -113,6 +116,22 @@ def skeleton_radius_errors_mm(centres_m: torch.Tensor, radii_m: torch.Tensor, tr
     return {"mae_mm": error_mm.abs().mean(dim=1), "bias_mm": error_mm.mean(dim=1),
             "junction_mae_mm": _masked_mean(error_mm.abs(), at_junction),
             "junction_bias_mm": _masked_mean(error_mm, at_junction)}
+
+
+def skeleton_axis_offsets_mm(centres_m: torch.Tensor, true_centres_m: torch.Tensor) -> dict:
+    """(B, S, 3) skeleton and (B, T, 3) true skeleton from the junction (m) -> (B,) distances (mm) by name.
+
+    axis_offset_mm: the mean distance of the skeleton's centres from the true axis (the local axis of
+    ops.axis_offsets), over the centres within one true centre spacing along it, so that those past its
+    ends do not count and those on a sub-branch beside it do; junction_axis_offset_mm: the same over the
+    centres whose nearest true centre lies within JUNCTION_REACH_M of the junction (nan where none is).
+    """
+    any_radius = torch.ones(true_centres_m.shape[:2], dtype=true_centres_m.dtype, device=true_centres_m.device)
+    perp_vector, nearest, along_axis = ops.axis_offsets(centres_m, true_centres_m, any_radius, math.inf)
+    offset_mm = 1000 * perp_vector.norm(dim=-1)
+    at_junction = along_axis & (torch.gather(ops.arc_length_from_first(true_centres_m), 1, nearest) <= JUNCTION_REACH_M)
+    return {"axis_offset_mm": _masked_mean(offset_mm, along_axis),
+            "junction_axis_offset_mm": _masked_mean(offset_mm, at_junction)}
 
 
 def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

@@ -34,7 +34,7 @@ LOG_TERMS = ("cd_coarse", "cd_dense", "denoise", "repulsion", "skeleton", "gan",
 # Validation figures logged after the training terms (older logs gain the columns, empty): where the
 # diameter is read, which the chamfer does not isolate. On run 41 neither picked a better epoch than
 # the chamfer (docs/training.md, session 31).
-LOG_VALIDATION = ("surface_junction_offset_mm", "skeleton_radius_junction_mae_mm")
+LOG_VALIDATION = ("surface_junction_offset_mm", "skeleton_radius_junction_mae_mm", "skeleton_junction_axis_offset_mm")
 LOG_COLUMNS = ("epoch", "stage", "lr", "train_total", "train_cd_dense", "val_cd_l1_x1000", "seconds",
                *(f"train_{term}" for term in LOG_TERMS if term != "cd_dense"), *(f"val_{v}" for v in LOG_VALIDATION))
 
@@ -185,7 +185,8 @@ def validate(run: Run, loader: DataLoader) -> dict[str, float]:
     best.pt. The junction figures are training.evaluate's, in mm; the skeleton's only where the
     model has a skeleton.
     """
-    from training.evaluate import points_in_metres, skeleton_radius_errors_mm, surface_offsets_mm
+    from training.evaluate import (points_in_metres, skeleton_axis_offsets_mm, skeleton_radius_errors_mm,
+                                   surface_offsets_mm)
 
     run.model.eval()
     sums: dict[str, list[float]] = {}
@@ -206,9 +207,12 @@ def validate(run: Run, loader: DataLoader) -> dict[str, float]:
             offsets = surface_offsets_mm(to_metres(outputs["dense"]), true_centres_m, true_radii_m)
             add("surface_junction_offset_mm", offsets["junction_offset_mm"])
             if run.config.uses_skeleton:
-                errors = skeleton_radius_errors_mm(to_metres(outputs["skeleton"]), outputs["skeleton_radii"] * scale,
-                                                   true_centres_m, true_radii_m)
+                centres_m = to_metres(outputs["skeleton"])
+                errors = skeleton_radius_errors_mm(centres_m, outputs["skeleton_radii"] * scale, true_centres_m,
+                                                   true_radii_m)
                 add("skeleton_radius_junction_mae_mm", errors["junction_mae_mm"])
+                add("skeleton_junction_axis_offset_mm",
+                    skeleton_axis_offsets_mm(centres_m, true_centres_m)["junction_axis_offset_mm"])
     means = {}
     for name, (total, count) in sums.items():
         total, count = _all_reduce_sum(total, count, run.device)

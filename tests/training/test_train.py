@@ -238,7 +238,7 @@ def test_validation_logs_evaluates_junction_figures_and_picks_best_pt_by_the_cha
     validation = validate(run, DataLoader(dataset, batch_size=2, collate_fn=collate))
     with torch.no_grad():
         records = _batch_records(run.model, collate([dataset[0], dataset[1]]), 0, with_skeleton=True)
-    for name in ("surface_junction_offset_mm", "skeleton_radius_junction_mae_mm"):
+    for name in ("surface_junction_offset_mm", "skeleton_radius_junction_mae_mm", "skeleton_junction_axis_offset_mm"):
         measured = [r[name] for r in records if r[name] is not None]  # an untrained model may miss the junction
         assert measured and validation[name] == pytest.approx(np.mean(measured), rel=1e-4), name
     assert validation["cd_l1_x1000"] > 0
@@ -388,7 +388,8 @@ def test_evaluate_reports_metres_for_every_sample_and_view(branch_dataset, tmp_p
     summary = result["summary"]
     assert {"cd_l1_x1000", "cd_l2_x1000", "fscore", "surface_offset_mm", "surface_bias_mm", "partial_surface_offset_mm",
             "partial_surface_bias_mm", "surface_junction_offset_mm", "surface_junction_bias_mm", "skeleton_cd_l1_x1000",
-            "skeleton_radius_mae_mm", "skeleton_radius_bias_mm"} <= set(summary)
+            "skeleton_radius_mae_mm", "skeleton_radius_bias_mm", "skeleton_axis_offset_mm",
+            "skeleton_junction_axis_offset_mm"} <= set(summary)
     # an untrained tiny model on tubes of 30-60 cm: CD-l1 of centimetres, not of normalised units
     assert 1 < summary["cd_l1_x1000"] < 500 and 0 <= summary["fscore"] <= 1
 
@@ -461,6 +462,42 @@ def test_evaluate_reads_radii_half_again_too_thick_as_half_the_true_radius_in_mm
         assert a["skeleton_radius_bias_mm"] == pytest.approx(a["skeleton_radius_mae_mm"], rel=1e-6)
         assert b["skeleton_radius_bias_mm"] == pytest.approx(-a["skeleton_radius_mae_mm"], rel=1e-4)
         assert a["skeleton_cd_l1_x1000"] < 1e-3
+
+
+def test_evaluate_reads_a_skeleton_moved_off_the_axis_as_that_distance_in_mm(branch_dataset):
+    """The true centres moved 5 mm square to the axis read 5 mm, past the reach only 0 at the junction;
+    centres moved past the axis's end are not counted."""
+    from training import ops
+    from training.config import JUNCTION_REACH_M
+    from training.evaluate import _batch_records
+
+    dataset = BranchDataset(branch_dataset, "train", 2048, augment=False, seed=0)
+    batch = collate([dataset[0], dataset[1]])
+    start, end = batch["skeleton"][:, :1], batch["skeleton"][:, -1:]
+    axis = (end - start) / torch.linalg.norm(end - start, dim=-1, keepdim=True)
+    square = torch.linalg.cross(axis, torch.tensor([0.0, 0.0, 1.0]).expand_as(axis))
+    square = square / torch.linalg.norm(square, dim=-1, keepdim=True)
+    five_mm = square * (0.005 / batch["scale"])[:, None, None]
+    arc_m = ops.arc_length_from_first(batch["skeleton"]) * batch["scale"][:, None]
+    past_reach = (arc_m > JUNCTION_REACH_M)[..., None]
+    past_end = batch["skeleton"] + (end - start) * 2.0  # beyond the true axis, so counted nowhere
+
+    def skeleton(centres):
+        return lambda partial: {"dense": batch["complete"], "skeleton": centres,
+                                "skeleton_radii": batch["skeleton_radii"]}
+
+    layouts = {"true": batch["skeleton"], "moved": batch["skeleton"] + five_mm,
+               "moved past the reach": torch.where(past_reach, batch["skeleton"] + five_mm, batch["skeleton"]),
+               "half past the end": torch.cat([batch["skeleton"][:, ::2] + five_mm, past_end[:, 1::2]], dim=1)}
+    records = {name: _batch_records(skeleton(centres), batch, 0, True) for name, centres in layouts.items()}
+    for i in range(2):
+        assert records["true"][i]["skeleton_axis_offset_mm"] < 1e-3
+        assert records["true"][i]["skeleton_junction_axis_offset_mm"] < 1e-3
+        for name in ("moved", "half past the end"):
+            assert records[name][i]["skeleton_axis_offset_mm"] == pytest.approx(5.0, rel=1e-3)
+            assert records[name][i]["skeleton_junction_axis_offset_mm"] == pytest.approx(5.0, rel=1e-3)
+        assert records["moved past the reach"][i]["skeleton_junction_axis_offset_mm"] < 1e-3
+        assert 0.5 < records["moved past the reach"][i]["skeleton_axis_offset_mm"] < 5.0
 
 
 def test_evaluate_reads_the_junction_radii_over_the_first_reach_of_the_true_axis_only(branch_dataset):
