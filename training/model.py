@@ -121,6 +121,12 @@ class ModelConfig:
     # (docs/training.md, run 43): a head trained with them reads base radii no closer (0.35, on training
     # trees too) and the same diameters with worse angles. Needs skeleton_radius_head.
     skeleton_radius_scan_spread: int = 0
+    # False: the published centres, each a convex combination of the coarse points, so inside their hull:
+    # where the completion leans to the scanned side (the thick bases, docs/training.md session 32) the
+    # centres lie about a radius off the axis. True: a head adds to each centre an offset from its pooled
+    # feature, the global feature and its place (at most SkeletonHead.CENTRE_OFFSET_LIMIT per axis, zero at
+    # the start), so the skeleton losses can move it out of the hull onto the axis. Needs skeleton.
+    skeleton_centre_offset: bool = False
     skeleton: bool = True
     denoise_queries: int = 64
     denoise_noise_std: float = 0.01  # AdaPoinTr's jitter on unit-sphere coordinates
@@ -149,7 +155,7 @@ class ModelConfig:
         if self.coarse_from_proxies and self.coarse_points % self.grouper_points[1]:
             problems.append(f"coarse_points {self.coarse_points} is not a multiple of the proxy count "
                             f"grouper_points[1] {self.grouper_points[1]} (coarse_from_proxies)")
-        for option in ("dense_outside_skeleton", "skeleton_radius_head"):
+        for option in ("dense_outside_skeleton", "skeleton_radius_head", "skeleton_centre_offset"):
             if getattr(self, option) and not self.skeleton:
                 problems.append(f"{option} needs the skeleton branch (skeleton = true)")
         if self.dense_outside_skeleton_gradient not in PUSH_GRADIENTS:
@@ -628,19 +634,24 @@ def scan_log_spread(centres: torch.Tensor, scan: torch.Tensor, k: int) -> torch.
 class SkeletonHead(nn.Module):
     """Point2Skeleton: K softmax weights over the Q coarse points give skeleton points and radii.
 
-    skeleton_j = sum_i w_ij p_i (a convex combination, so inside the coarse hull);
-    base radius_j = sum_i w_ij min_l |p_i - skeleton_l| (non-negative); with config.skeleton_radius_head
-    the radius is base_j exp(c_j), c_j from the skeleton point's own feature sum_i w_ij q_i, the global
-    feature, its place and log base_j (and, with config.skeleton_radius_scan_neighbours = k, the log
-    distances to its k nearest scan points; with config.skeleton_radius_scan_spread = k, the log spread
-    of its k nearest scan points, scan_log_spread). The weights, place and base are detached, so the radius
-    loss's gradient reaches neither the centres nor the published radius directly; through q and the
-    global feature it reaches the skeleton decoder and the encoder, which the centres depend on too.
+    skeleton_j = sum_i w_ij p_i (a convex combination, so inside the coarse hull), plus, with
+    config.skeleton_centre_offset, an offset from its pooled feature sum_i w_ij q_i, the global feature and
+    its place (at most CENTRE_OFFSET_LIMIT per axis); base radius_j = sum_i w_ij min_l |p_i - skeleton_l|
+    (non-negative); with config.skeleton_radius_head the radius is base_j exp(c_j), c_j from the skeleton
+    point's pooled feature, the global feature, its place and log base_j (and, with
+    config.skeleton_radius_scan_neighbours = k, the log distances to its k nearest scan points; with
+    config.skeleton_radius_scan_spread = k, the log spread of its k nearest scan points, scan_log_spread).
+    The weights, place and base are detached, so the radius loss's gradient reaches neither the centres
+    nor the published radius directly; through q and the global feature it reaches the skeleton decoder
+    and the encoder, which the centres depend on too.
     """
 
     # Only a guard against overflow on scans unlike the training data: a bound that training can reach
     # stops the head (under e^+-2 via tanh, run 30's early, too thick base radii held c on the flat part).
     RADIUS_SCALE_LOG_LIMIT = 8.0
+    # Normalised units (the unit sphere): a few radii of the thickest bases (about 0.04), so a bound only
+    # against scans unlike the training data, as the radius's is.
+    CENTRE_OFFSET_LIMIT = 0.1
 
     def __init__(self, config: ModelConfig):
         super().__init__()
@@ -648,6 +659,12 @@ class SkeletonHead(nn.Module):
         self.radius_scale = None
         self.scan_neighbours = config.skeleton_radius_scan_neighbours
         self.scan_spread = config.skeleton_radius_scan_spread
+        self.centre_offset = None
+        if config.skeleton_centre_offset:
+            self.centre_offset = mlp([config.global_dim + config.encoder_dim + 3, *config.skeleton_hidden, 3])
+            # Zero at the start, so the head begins as the published centres.
+            nn.init.zeros_(self.centre_offset[-1].weight)
+            nn.init.zeros_(self.centre_offset[-1].bias)
         if config.skeleton_radius_head:
             spread_features = 3 if self.scan_spread else 0
             features = config.global_dim + config.encoder_dim + 4 + self.scan_neighbours + spread_features
@@ -665,6 +682,9 @@ class SkeletonHead(nn.Module):
         expanded = global_feature.unsqueeze(1).expand(-1, q.shape[1], -1)
         weights = self.net(torch.cat([expanded, q, xyz], dim=-1)).softmax(dim=1)
         skeleton = weights.transpose(1, 2) @ xyz
+        if self.centre_offset is not None:
+            features = torch.cat([self._pooled_features(global_feature, q, weights), skeleton], dim=-1)
+            skeleton = skeleton + self.CENTRE_OFFSET_LIMIT * torch.tanh(self.centre_offset(features))
         nearest = ops.square_distances(xyz, skeleton).amin(dim=-1).clamp_min(1e-12).sqrt()  # B Q
         base = (weights.transpose(1, 2) @ nearest.unsqueeze(-1)).squeeze(-1)
         if self.radius_scale is None:
@@ -674,12 +694,16 @@ class SkeletonHead(nn.Module):
         radii = fixed * factor
         return skeleton, radii, weights, base
 
+    @staticmethod
+    def _pooled_features(global_feature, q, weights):
+        """(B, G), q (B, Q, D), weights (B, Q, K) -> (B, K, G + D): the global feature, each point's pooled q."""
+        expanded = global_feature.unsqueeze(1).expand(-1, weights.shape[2], -1)
+        return torch.cat([expanded, weights.transpose(1, 2) @ q], dim=-1)
+
     def _radius_factor(self, global_feature, q, skeleton, weights, base, partial):
         """exp(c) (B, K) of each skeleton point, from its pooled feature (B, K, D), the global one, its place and radius."""
-        pooled = weights.transpose(1, 2) @ q
-        expanded = global_feature.unsqueeze(1).expand(-1, skeleton.shape[1], -1)
         log_base = base.clamp_min(1e-6).log().unsqueeze(-1)
-        features = [expanded, pooled, skeleton, log_base]
+        features = [self._pooled_features(global_feature, q, weights), skeleton, log_base]
         if self.scan_neighbours:
             features.append(scan_log_distances(skeleton, partial.detach(), self.scan_neighbours))
         if self.scan_spread:

@@ -119,24 +119,45 @@ def test_parity_with_a_model_option(tmp_path, option):
     assert matched < PARITY, (plain, matched)
 
 
+def _exported_with_a_learned_head(tmp_path: Path, config: Path, head: str) -> tuple[Path, Path]:
+    """(checkpoint, ONNX path) of a random model whose zero-initialised head `head` was given weights."""
+    checkpoint, path = export_random_model(tmp_path, str(config))
+    state = torch.load(checkpoint, weights_only=True)
+    weights = sorted(k for k in state["model"] if k.startswith(f"skeleton_head.{head}.") and k.endswith(".weight"))
+    last = state["model"][max(weights, key=lambda k: int(k.split(".")[2]))]
+    assert not last.any()  # a fresh head changes nothing; give it a correction to export
+    last.normal_(0.0, 0.5, generator=torch.Generator().manual_seed(0))
+    torch.save(state, checkpoint)
+    export_checkpoint(checkpoint, path)
+    return checkpoint, path
+
+
+def _with_and_without_head(checkpoint: Path, head: str, output: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """The checkpoint's `output` on two normalised inputs, with its skeleton head's `head` and without it."""
+    _, model, _ = load_model(checkpoint)
+    inputs = torch.from_numpy(normalised_inputs(model.config.input_points, 2))
+    with torch.no_grad():
+        with_head = model(inputs)[output]
+        setattr(model.skeleton_head, head, None)
+        return with_head, model(inputs)[output]
+
+
 @pytest.mark.parametrize("scan_input", [{}, {"skeleton_radius_scan_neighbours": 8},
                                         {"skeleton_radius_scan_spread": 16}])
 def test_parity_with_a_skeleton_radius_head_that_has_learned(tmp_path, scan_input):
     config = _tiny_with(tmp_path, "skeleton_radius_head", **scan_input)
-    checkpoint, path = export_random_model(tmp_path, str(config))
-    state = torch.load(checkpoint, weights_only=True)
-    head = sorted(k for k in state["model"] if k.startswith("skeleton_head.radius_scale.") and k.endswith(".weight"))
-    last = state["model"][max(head, key=lambda k: int(k.split(".")[2]))]
-    assert not last.any()  # a fresh head is the published radius; give it a correction to export
-    last.normal_(0.0, 0.5, generator=torch.Generator().manual_seed(0))
-    torch.save(state, checkpoint)
-    export_checkpoint(checkpoint, path)
-    _, model, _ = load_model(checkpoint)
-    with torch.no_grad():
-        radii = model(torch.from_numpy(normalised_inputs(model.config.input_points, 2)))["skeleton_radii"]
-        model.skeleton_head.radius_scale = None
-        published = model(torch.from_numpy(normalised_inputs(model.config.input_points, 2)))["skeleton_radii"]
+    checkpoint, path = _exported_with_a_learned_head(tmp_path, config, "radius_scale")
+    radii, published = _with_and_without_head(checkpoint, "radius_scale", "skeleton_radii")
     assert not torch.allclose(radii, published, rtol=0.05)  # the correction is in the exported radii
+    plain, matched = parity(checkpoint, path, 2)
+    assert matched < PARITY, (plain, matched)
+
+
+def test_parity_with_a_skeleton_centre_offset_that_has_learned(tmp_path):
+    config = _tiny_with(tmp_path, "skeleton_centre_offset")
+    checkpoint, path = _exported_with_a_learned_head(tmp_path, config, "centre_offset")
+    centres, published = _with_and_without_head(checkpoint, "centre_offset", "skeleton")
+    assert (centres - published).abs().amax() > 0.01  # the offset is in the exported centres
     plain, matched = parity(checkpoint, path, 2)
     assert matched < PARITY, (plain, matched)
 

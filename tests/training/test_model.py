@@ -375,10 +375,64 @@ def test_radius_loss_trains_the_radius_head_not_where_the_skeleton_points_sit():
     assert all(p.grad is None or p.grad.abs().sum() == 0 for p in head.net.parameters())
 
 
+def test_skeleton_centre_offset_starts_as_the_published_centres_and_is_bounded():
+    plain = _model(TINY).eval()
+    offset = _model(ModelConfig.tiny(skeleton_centre_offset=True)).eval()
+    missing = offset.load_state_dict(plain.state_dict(), strict=False).missing_keys
+    assert missing and all(k.startswith("skeleton_head.centre_offset.") for k in missing)
+    partial = _cloud(2, TINY.input_points)
+    with torch.no_grad():
+        base, out = plain(partial), offset(partial)
+        for name in ("dense", "skeleton", "skeleton_radii"):
+            torch.testing.assert_close(out[name], base[name])
+        limit = offset.skeleton_head.CENTRE_OFFSET_LIMIT
+        offset.skeleton_head.centre_offset[-1].bias.copy_(torch.tensor([1000.0, -1000.0, 0.0]))
+        moved = offset(partial)["skeleton"]
+    torch.testing.assert_close(moved - base["skeleton"], torch.tensor([limit, -limit, 0.0]).expand_as(moved))
+
+
+def _fit_skeleton_to_an_axis_outside_the_coarse_hull(centre_offset: bool) -> tuple[float, float]:
+    """Fit a tiny SkeletonHead's centres to the z axis from coarse points on a quarter arc of radius 0.05.
+
+    Returns the centres' (smallest, mean) distance from the axis after 300 Adam steps on skeleton_cd_loss.
+    """
+    from training import losses
+    from training.model import SkeletonHead
+
+    torch.manual_seed(0)
+    config = ModelConfig.tiny(skeleton_centre_offset=centre_offset)
+    head = SkeletonHead(config)
+    radius, g = 0.05, torch.Generator().manual_seed(3)
+    angle = torch.rand(1, 64, generator=g) * (np.pi / 2)  # only the scanned quarter of the surface
+    z = torch.rand(1, 64, generator=g) * 0.6 - 0.3
+    coarse = torch.stack([radius * torch.cos(angle), radius * torch.sin(angle), z], dim=-1)
+    axis = torch.stack([torch.zeros(50), torch.zeros(50), torch.linspace(-0.3, 0.3, 50)], dim=-1)[None]
+    global_feature = torch.randn(1, config.global_dim, generator=g)
+    q = torch.randn(1, 64, config.encoder_dim, generator=g)
+    optimiser = torch.optim.Adam(head.parameters(), lr=3e-3)
+    for _ in range(300):
+        optimiser.zero_grad()
+        losses.skeleton_cd_loss(head(global_feature, q, coarse, coarse)[0], axis).backward()
+        optimiser.step()
+    with torch.no_grad():
+        off_axis = head(global_feature, q, coarse, coarse)[0][0, :, :2].norm(dim=-1)
+    return off_axis.min().item(), off_axis.mean().item()
+
+
+def test_skeleton_centre_offset_lets_the_skeleton_loss_reach_an_axis_outside_the_coarse_hull():
+    # A convex combination of points on a quarter arc lies at least radius / sqrt(2) (the chord's
+    # midpoint) from the arc's axis, whatever its weights learn; the offset head can reach the axis.
+    radius = 0.05
+    nearest, _ = _fit_skeleton_to_an_axis_outside_the_coarse_hull(centre_offset=False)
+    assert nearest >= radius / np.sqrt(2) - 1e-6
+    _, mean = _fit_skeleton_to_an_axis_outside_the_coarse_hull(centre_offset=True)
+    assert mean < 0.1 * radius
+
+
 def test_config_validation_and_round_trip():
     with pytest.raises(ValueError, match="multiple of queries"):
         ModelConfig.tiny(dense_points=500)
-    for option in ("dense_outside_skeleton", "skeleton_radius_head"):
+    for option in ("dense_outside_skeleton", "skeleton_radius_head", "skeleton_centre_offset"):
         with pytest.raises(ValueError, match=f"{option} needs the skeleton"):
             ModelConfig.tiny(skeleton=False, **{option: True})
     with pytest.raises(ValueError, match="gradient needs the push"):
