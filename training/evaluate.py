@@ -11,9 +11,10 @@ the completion reads the branch thin); null for a view with no point near the ax
 for the partial (the model's 2048 input points) says whether the completion's surface is better
 than the scan's. Each skeleton radius is compared with its nearest true centre's, as an absolute
 and a signed mean in mm, and each skeleton centre's distance from the true axis is averaged in mm
-(skeleton_axis_offset_mm). All three are also reported over the first JUNCTION_REACH_M of the true
-axis from the junction only (junction_ in their names; null where nothing lies there): the stretch
-the diameter is read from.
+(skeleton_axis_offset_mm), with the share of the true axis that a skeleton centre lies within
+FSCORE_THRESHOLD_M of (skeleton_axis_recall). All are also reported over the first JUNCTION_REACH_M
+of the true axis from the junction only (junction_ in their names; null where nothing lies there):
+the stretch the diameter is read from.
 """
 
 from __future__ import annotations
@@ -81,7 +82,7 @@ def _batch_records(model, batch: dict, view: int, with_skeleton: bool) -> list[d
         metrics.update({f"skeleton_radius_{key}": value for key, value in
                         skeleton_radius_errors_mm(skeleton, radii, true_skeleton, true_radii).items()})
         metrics.update({f"skeleton_{key}": value for key, value in
-                        skeleton_axis_offsets_mm(skeleton, true_skeleton).items()})
+                        skeleton_axis_fit(skeleton, true_skeleton).items()})
     value = lambda v: None if math.isnan(v) else v  # noqa: E731
     return [{"sample_id": batch["sample_id"][i], "view": view, **{k: value(float(v[i])) for k, v in metrics.items()}}
             for i in range(len(dense))]
@@ -118,20 +119,27 @@ def skeleton_radius_errors_mm(centres_m: torch.Tensor, radii_m: torch.Tensor, tr
             "junction_bias_mm": _masked_mean(error_mm, at_junction)}
 
 
-def skeleton_axis_offsets_mm(centres_m: torch.Tensor, true_centres_m: torch.Tensor) -> dict:
-    """(B, S, 3) skeleton and (B, T, 3) true skeleton from the junction (m) -> (B,) distances (mm) by name.
+def skeleton_axis_fit(centres_m: torch.Tensor, true_centres_m: torch.Tensor) -> dict:
+    """(B, S, 3) skeleton and (B, T, 3) true skeleton from the junction (m) -> (B,) figures by name.
 
     axis_offset_mm: the mean distance of the skeleton's centres from the true axis (the local axis of
     ops.axis_offsets), over the centres within one true centre spacing along it, so that those past its
-    ends do not count and those on a sub-branch beside it do; junction_axis_offset_mm: the same over the
-    centres whose nearest true centre lies within JUNCTION_REACH_M of the junction (nan where none is).
+    ends do not count and those on a sub-branch beside it do. axis_recall: the share of the true centres
+    that have a skeleton centre closer than FSCORE_THRESHOLD_M, the F-score's recall: a skeleton bunched
+    on part of the branch sits on the axis and still misses the rest. junction_axis_offset_mm and
+    junction_axis_recall: the same over the centres whose nearest true centre (for the recall: the true
+    centres) lie within JUNCTION_REACH_M of the junction along the axis (offset nan where none is).
     """
     any_radius = torch.ones(true_centres_m.shape[:2], dtype=true_centres_m.dtype, device=true_centres_m.device)
     perp_vector, nearest, along_axis = ops.axis_offsets(centres_m, true_centres_m, any_radius, math.inf)
     offset_mm = 1000 * perp_vector.norm(dim=-1)
-    at_junction = along_axis & (torch.gather(ops.arc_length_from_first(true_centres_m), 1, nearest) <= JUNCTION_REACH_M)
+    true_at_junction = ops.arc_length_from_first(true_centres_m) <= JUNCTION_REACH_M
+    at_junction = along_axis & torch.gather(true_at_junction, 1, nearest)
+    to_skeleton_m, _ = ops.nearest_neighbour(true_centres_m, centres_m)
+    covered = (to_skeleton_m < FSCORE_THRESHOLD_M).to(offset_mm.dtype)
     return {"axis_offset_mm": _masked_mean(offset_mm, along_axis),
-            "junction_axis_offset_mm": _masked_mean(offset_mm, at_junction)}
+            "junction_axis_offset_mm": _masked_mean(offset_mm, at_junction),
+            "axis_recall": covered.mean(dim=1), "junction_axis_recall": _masked_mean(covered, true_at_junction)}
 
 
 def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:

@@ -34,7 +34,8 @@ LOG_TERMS = ("cd_coarse", "cd_dense", "denoise", "repulsion", "skeleton", "gan",
 # Validation figures logged after the training terms (older logs gain the columns, empty): where the
 # diameter is read, which the chamfer does not isolate. On run 41 neither picked a better epoch than
 # the chamfer (docs/training.md, session 31).
-LOG_VALIDATION = ("surface_junction_offset_mm", "skeleton_radius_junction_mae_mm", "skeleton_junction_axis_offset_mm")
+LOG_VALIDATION = ("surface_junction_offset_mm", "skeleton_radius_junction_mae_mm", "skeleton_junction_axis_offset_mm",
+                  "skeleton_junction_axis_recall")
 LOG_COLUMNS = ("epoch", "stage", "lr", "train_total", "train_cd_dense", "val_cd_l1_x1000", "seconds",
                *(f"train_{term}" for term in LOG_TERMS if term != "cd_dense"), *(f"val_{v}" for v in LOG_VALIDATION))
 
@@ -185,8 +186,7 @@ def validate(run: Run, loader: DataLoader) -> dict[str, float]:
     best.pt. The junction figures are training.evaluate's, in mm; the skeleton's only where the
     model has a skeleton.
     """
-    from training.evaluate import (points_in_metres, skeleton_axis_offsets_mm, skeleton_radius_errors_mm,
-                                   surface_offsets_mm)
+    from training.evaluate import points_in_metres, skeleton_axis_fit, skeleton_radius_errors_mm, surface_offsets_mm
 
     run.model.eval()
     sums: dict[str, list[float]] = {}
@@ -211,8 +211,9 @@ def validate(run: Run, loader: DataLoader) -> dict[str, float]:
                 errors = skeleton_radius_errors_mm(centres_m, outputs["skeleton_radii"] * scale, true_centres_m,
                                                    true_radii_m)
                 add("skeleton_radius_junction_mae_mm", errors["junction_mae_mm"])
-                add("skeleton_junction_axis_offset_mm",
-                    skeleton_axis_offsets_mm(centres_m, true_centres_m)["junction_axis_offset_mm"])
+                axis_fit = skeleton_axis_fit(centres_m, true_centres_m)
+                add("skeleton_junction_axis_offset_mm", axis_fit["junction_axis_offset_mm"])
+                add("skeleton_junction_axis_recall", axis_fit["junction_axis_recall"])
     means = {}
     for name, (total, count) in sums.items():
         total, count = _all_reduce_sum(total, count, run.device)

@@ -238,7 +238,8 @@ def test_validation_logs_evaluates_junction_figures_and_picks_best_pt_by_the_cha
     validation = validate(run, DataLoader(dataset, batch_size=2, collate_fn=collate))
     with torch.no_grad():
         records = _batch_records(run.model, collate([dataset[0], dataset[1]]), 0, with_skeleton=True)
-    for name in ("surface_junction_offset_mm", "skeleton_radius_junction_mae_mm", "skeleton_junction_axis_offset_mm"):
+    for name in ("surface_junction_offset_mm", "skeleton_radius_junction_mae_mm", "skeleton_junction_axis_offset_mm",
+                 "skeleton_junction_axis_recall"):
         measured = [r[name] for r in records if r[name] is not None]  # an untrained model may miss the junction
         assert measured and validation[name] == pytest.approx(np.mean(measured), rel=1e-4), name
     assert validation["cd_l1_x1000"] > 0
@@ -389,7 +390,7 @@ def test_evaluate_reports_metres_for_every_sample_and_view(branch_dataset, tmp_p
     assert {"cd_l1_x1000", "cd_l2_x1000", "fscore", "surface_offset_mm", "surface_bias_mm", "partial_surface_offset_mm",
             "partial_surface_bias_mm", "surface_junction_offset_mm", "surface_junction_bias_mm", "skeleton_cd_l1_x1000",
             "skeleton_radius_mae_mm", "skeleton_radius_bias_mm", "skeleton_axis_offset_mm",
-            "skeleton_junction_axis_offset_mm"} <= set(summary)
+            "skeleton_junction_axis_offset_mm", "skeleton_axis_recall", "skeleton_junction_axis_recall"} <= set(summary)
     # an untrained tiny model on tubes of 30-60 cm: CD-l1 of centimetres, not of normalised units
     assert 1 < summary["cd_l1_x1000"] < 500 and 0 <= summary["fscore"] <= 1
 
@@ -498,6 +499,25 @@ def test_evaluate_reads_a_skeleton_moved_off_the_axis_as_that_distance_in_mm(bra
             assert records[name][i]["skeleton_junction_axis_offset_mm"] == pytest.approx(5.0, rel=1e-3)
         assert records["moved past the reach"][i]["skeleton_junction_axis_offset_mm"] < 1e-3
         assert 0.5 < records["moved past the reach"][i]["skeleton_axis_offset_mm"] < 5.0
+        assert all(records[name][i]["skeleton_axis_recall"] == 1.0 for name in ("true", "moved"))
+
+
+def test_evaluate_reads_a_skeleton_bunched_on_half_the_axis_as_missing_the_rest(branch_dataset):
+    """Every centre on the first half of the true axis: no offset, and a recall of the true centres within 1 cm."""
+    from training.evaluate import FSCORE_THRESHOLD_M, _batch_records
+
+    dataset = BranchDataset(branch_dataset, "train", 2048, augment=False, seed=0)
+    batch = collate([dataset[0], dataset[1]])
+    first_half = batch["skeleton"][:, :50]
+    centres = torch.cat([first_half, first_half], dim=1)
+    bunched = lambda partial: {"dense": batch["complete"], "skeleton": centres,  # noqa: E731
+                               "skeleton_radii": batch["skeleton_radii"]}
+    true_m = (batch["skeleton"] * batch["scale"][:, None, None]).double().numpy()
+    for i, record in enumerate(_batch_records(bunched, batch, 0, True)):
+        gaps_m = np.sqrt(((true_m[i][:, None] - true_m[i][None, :50]) ** 2).sum(-1)).min(1)
+        assert record["skeleton_axis_recall"] == pytest.approx((gaps_m < FSCORE_THRESHOLD_M).mean(), abs=1e-6)
+        assert 0.5 <= record["skeleton_axis_recall"] < 0.7 and record["skeleton_junction_axis_recall"] == 1.0
+        assert record["skeleton_axis_offset_mm"] < 1e-3
 
 
 def test_evaluate_reads_the_junction_radii_over_the_first_reach_of_the_true_axis_only(branch_dataset):
