@@ -126,6 +126,8 @@ class ModelConfig:
     # centres lie about a radius off the axis. True: a head adds to each centre an offset from its pooled
     # feature, the global feature and its place (at most SkeletonHead.CENTRE_OFFSET_LIMIT per axis, zero at
     # the start), so the skeleton losses can move it out of the hull onto the axis. Needs skeleton.
+    # Measured (docs/training.md, run 44): the offsets grow to 3 mm and bring the centres only 0.2 mm
+    # nearer the axis; with them zeroed the same weights read diameters 0.08 mm further.
     skeleton_centre_offset: bool = False
     skeleton: bool = True
     denoise_queries: int = 64
