@@ -32,8 +32,8 @@ CHECKPOINT_FORMAT = 1
 LOG_TERMS = ("cd_coarse", "cd_dense", "denoise", "repulsion", "skeleton", "gan", "variance", "discriminator",
              "surface", "balance", "interior", "skeleton_radius")
 # Validation figures logged after the training terms (older logs gain the columns, empty): where the
-# diameter is read, which the chamfer does not isolate. On run 41 neither picked a better epoch than
-# the chamfer (docs/training.md, session 31).
+# diameter is read, which the chamfer does not isolate. On run 41 neither of the first two picked a better
+# epoch than the chamfer (docs/training.md, session 31); the skeleton's place and coverage came in session 34.
 LOG_VALIDATION = ("surface_junction_offset_mm", "skeleton_radius_junction_mae_mm", "skeleton_junction_axis_offset_mm",
                   "skeleton_junction_axis_recall")
 LOG_COLUMNS = ("epoch", "stage", "lr", "train_total", "train_cd_dense", "val_cd_l1_x1000", "seconds",
@@ -183,8 +183,8 @@ def validate(run: Run, loader: DataLoader) -> dict[str, float]:
     """Means over a loader's samples, by name (nan where no sample has one): cd_l1_x1000 and LOG_VALIDATION's.
 
     cd_l1_x1000: the dense output's CD-l1 in normalised units, as the loss sees it, which picks
-    best.pt. The junction figures are training.evaluate's, in mm; the skeleton's only where the
-    model has a skeleton.
+    best.pt. The junction figures are training.evaluate's, in mm (the axis recall a share); the
+    skeleton's only where the model has a skeleton.
     """
     from training.evaluate import points_in_metres, skeleton_axis_fit, skeleton_radius_errors_mm, surface_offsets_mm
 

@@ -466,7 +466,7 @@ def test_evaluate_reads_radii_half_again_too_thick_as_half_the_true_radius_in_mm
 
 
 def test_evaluate_reads_a_skeleton_moved_off_the_axis_as_that_distance_in_mm(branch_dataset):
-    """The true centres moved 5 mm square to the axis read 5 mm, past the reach only 0 at the junction;
+    """True centres moved 5 mm square to the axis read 5 mm; moved only past the reach, 0 at the junction;
     centres moved past the axis's end are not counted."""
     from training import ops
     from training.config import JUNCTION_REACH_M
