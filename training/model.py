@@ -128,8 +128,8 @@ class ModelConfig:
     # the start), so the skeleton losses can move it out of the hull onto the axis. Needs skeleton.
     # Measured (docs/training.md, run 44): the offsets grow to 3 mm and bring the centres only 0.2 mm
     # nearer the axis; with them zeroed the same weights read diameters 0.08 mm further. Against its
-    # control (run 45, one seed) it reads 0.61 mm closer at epoch 14 and 0.19 mm at epoch 16, within
-    # the drift of two epochs; so it stays off.
+    # control (run 45) it reads 0.61 mm closer at epoch 14, 0.19 at epoch 16 and 0.37 with four epochs'
+    # weights averaged: ahead each time, but on one seed and within two epochs' drift, so it stays off.
     skeleton_centre_offset: bool = False
     skeleton: bool = True
     denoise_queries: int = 64
