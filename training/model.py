@@ -129,7 +129,8 @@ class ModelConfig:
     # Measured (docs/training.md, run 44): the offsets grow to 3 mm and bring the centres only 0.2 mm
     # nearer the axis; with them zeroed the same weights read diameters 0.08 mm further. Against its
     # control (run 45) it reads 0.61 mm closer at epoch 14, 0.19 at epoch 16 and 0.37 with four epochs'
-    # weights averaged: ahead each time, but on one seed and within two epochs' drift, so it stays off.
+    # weights averaged: ahead each time on that seed, but at seed 2 (run 47) it reads 0.84 mm further than
+    # run 44 at epoch 14 and no closer than the seed-1 control over four epochs, so it stays off.
     skeleton_centre_offset: bool = False
     skeleton: bool = True
     denoise_queries: int = 64
