@@ -130,7 +130,7 @@ class ModelConfig:
     # nearer the axis; with them zeroed the same weights read diameters 0.08 mm further. Against its
     # control (run 45) it reads 0.61 mm closer at epoch 14, 0.19 at epoch 16 and 0.37 with four epochs'
     # weights averaged: ahead each time on that seed, but at seed 2 (run 47) it reads 0.84 mm further than
-    # run 44 at epoch 14 and no closer than the seed-1 control over four epochs, so it stays off.
+    # run 44 at epoch 14 and no closer than the seed-1 control at epochs 14 and 16, so it stays off.
     skeleton_centre_offset: bool = False
     skeleton: bool = True
     denoise_queries: int = 64
