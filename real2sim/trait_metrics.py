@@ -39,6 +39,34 @@ def error_summary(measured: list, truth: list) -> ErrorSummary:
 
 
 @dataclass(frozen=True)
+class Agreement:
+    """How a reading follows the truth: measured ~ intercept + slope x true by least squares, and Pearson's r.
+
+    A slope under 1 is proportional bias: a reading with slope 0.5 gains only half a millimetre per
+    millimetre of true diameter, which no mean error shows (it reads thin branches thick and thick ones thin).
+    nan where fewer than two cases were measured or the true values do not vary.
+    """
+
+    cases: int
+    slope: float
+    intercept: float
+    r: float
+
+
+def agreement(measured: np.ndarray, truth: np.ndarray) -> Agreement:
+    """Least-squares slope and intercept of measured (k,) on truth (k,), same units, and their correlation."""
+    m, t = np.asarray(measured, dtype=np.float64), np.asarray(truth, dtype=np.float64)
+    if m.shape != t.shape or m.ndim != 1:
+        raise ValueError(f"measured and truth must be (k,) alike, got {m.shape} and {t.shape}")
+    if len(m) < 2 or np.ptp(t) == 0:
+        return Agreement(len(m), float("nan"), float("nan"), float("nan"))
+    dt, dm = t - t.mean(), m - m.mean()
+    slope = float(dt @ dm / (dt @ dt))
+    r = float(dt @ dm / np.sqrt((dt @ dt) * (dm @ dm))) if dm.any() else float("nan")
+    return Agreement(len(m), slope, float(m.mean() - slope * t.mean()), r)
+
+
+@dataclass(frozen=True)
 class CutScore:
     """Cut decisions against the true ones: counts and precision / recall (0 when their denominator is 0)."""
 

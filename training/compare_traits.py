@@ -27,7 +27,7 @@ import numpy as np
 from onnx_export.runtime import BranchCompleter, ModelCompatibilityError
 from real2sim.atomic import atomic_write_bytes
 from real2sim.scan_realism import class_labels, diameter_class
-from real2sim.trait_metrics import PairedDifference, error_summary, tree_bootstrap_difference
+from real2sim.trait_metrics import PairedDifference, agreement, error_summary, tree_bootstrap_difference
 from training.sim2real_report import (ALL_SPLITS, BASELINE, ReportConfig, ReportConfigError, Row, TestBranch,
                                       load_report_config, measure_row, test_branches)
 
@@ -129,9 +129,12 @@ def _errors(r: Readings, truth: np.ndarray, trait: str, mask: np.ndarray) -> np.
     return (getattr(r, trait) - truth[:, None])[mask]
 
 
+def _true(truth: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    return np.broadcast_to(truth[:, None], mask.shape)[mask]
+
+
 def _summary(r: Readings, truth: np.ndarray, trait: str, mask: np.ndarray) -> dict:
-    true = np.broadcast_to(truth[:, None], mask.shape)[mask]
-    return asdict(error_summary(getattr(r, trait)[mask].tolist(), true.tolist()))
+    return asdict(error_summary(getattr(r, trait)[mask].tolist(), _true(truth, mask).tolist()))
 
 
 def compare(readings: list[Readings], branches: list[TestBranch],
@@ -139,9 +142,9 @@ def compare(readings: list[Readings], branches: list[TestBranch],
     """Paired errors of every reading (the scan first) and intervals of each model against the scan and the first model.
 
     Returns {"paired": {trait: cases}, "rows": [...], "differences": [...]}: per row the ErrorSummary fields
-    (MAE, MAPE, RMSE, bias) of both traits, the diameter's by class of the true diameter, and the mean
-    CD-l1 x 1000 over all views; per difference the tree-bootstrap PairedDifference of absolute errors
-    (negative: the first-named reads better).
+    (MAE, MAPE, RMSE, bias) of both traits, the diameter's by class of the true diameter, each trait's
+    Agreement with the truth (slope, intercept, r), and the mean CD-l1 x 1000 over all views; per difference
+    the tree-bootstrap PairedDifference of absolute errors (negative: the first-named reads better).
     """
     truth = {t: np.array([np.nan if getattr(b.truth, t) is None else getattr(b.truth, t) for b in branches])
              for t in COMPARED_TRAITS}
@@ -154,6 +157,8 @@ def compare(readings: list[Readings], branches: list[TestBranch],
         row = {"name": r.name, "cd_l1_x1000": float(np.nanmean(r.cd_l1_x1000))}
         for t in COMPARED_TRAITS:
             row[t] = _summary(r, truth[t], t, masks[t])
+        row["agreement"] = {t: asdict(agreement(getattr(r, t)[masks[t]], _true(truth[t], masks[t])))
+                            for t in COMPARED_TRAITS}
         row["diameter_by_size"] = {label: _summary(r, truth["diameter_mm"], "diameter_mm",
                                                    masks["diameter_mm"] & (size_class == k))
                                    for k, label in enumerate(labels)}
@@ -193,14 +198,18 @@ def comparison_markdown(result: dict, title: str) -> str:
     labels = list(rows[0]["diameter_by_size"])
     lines = [f"# {title}", "",
              f"Paired on {result['paired']['diameter_mm']} views for diameter, {result['paired']['crotch_angle_deg']} "
-             "for crotch angle. Cells: MAE (x the scan's), mean signed error; by size: MAE, bias (cases).", "",
+             "for crotch angle. Cells: MAE (x the scan's), mean signed error; by size: MAE, bias (cases); "
+             "slope, r: the least-squares slope of the reading on the true diameter (1: it follows the truth "
+             "millimetre for millimetre), and their correlation.", "",
              "| reading | diameter (mm) | " + " | ".join(f"diameter, true {c}" for c in labels)
-             + " | crotch angle (deg) | CD-l1 x 1000 |",
-             "|---" * (len(labels) + 4) + "|"]
+             + " | diameter slope, r | crotch angle (deg) | CD-l1 x 1000 |",
+             "|---" * (len(labels) + 5) + "|"]
     for row in rows:
         by_size = [f"{_cell(s)} ({s['cases']})" if s["cases"] else "-" for s in row["diameter_by_size"].values()]
+        fit = row["agreement"]["diameter_mm"]
+        angle = _cell(row["crotch_angle_deg"], scan["crotch_angle_deg"])
         lines.append(f"| {row['name']} | {_cell(row['diameter_mm'], scan['diameter_mm'])} | " + " | ".join(by_size)
-                     + f" | {_cell(row['crotch_angle_deg'], scan['crotch_angle_deg'])} | {row['cd_l1_x1000']:.2f} |")
+                     + f" | {fit['slope']:.2f}, {fit['r']:.2f} | {angle} | {row['cd_l1_x1000']:.2f} |")
     lines += ["", "Difference of absolute errors, a - b (negative: a reads closer to the truth), with its 95 % "
               "interval from resampling whole trees:", "",
               "| a - b | diameter (mm) | crotch angle (deg) |", "|---|---|---|"]

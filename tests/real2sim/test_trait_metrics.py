@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from real2sim.trait_metrics import cut_score, error_summary, tree_bootstrap_difference
+from real2sim.trait_metrics import agreement, cut_score, error_summary, tree_bootstrap_difference
 
 
 def test_error_summary_skips_unmeasured_cases():
@@ -25,6 +25,28 @@ def test_error_summary_with_nothing_measured_is_nan_not_an_error():
     assert s.measured == 0 and math.isnan(s.mae) and s.measured_fraction == 0.0
     with pytest.raises(ValueError, match="2 measurements for 1"):
         error_summary([1.0, 2.0], [1.0])
+
+
+def test_agreement_matches_numpy_and_sees_a_saturating_reading():
+    rng = np.random.default_rng(3)
+    truth = rng.uniform(5.0, 30.0, 200)
+    measured = 4.0 + 0.5 * truth + rng.normal(0.0, 1.0, 200)
+    a = agreement(measured, truth)
+    slope, intercept = np.polyfit(truth, measured, 1)
+    assert (a.cases, a.slope, a.intercept) == (200, pytest.approx(slope), pytest.approx(intercept))
+    assert a.r == pytest.approx(np.corrcoef(truth, measured)[0, 1])
+    assert 0.45 < a.slope < 0.55  # half a millimetre per millimetre, though the mean error is small
+    exact = agreement(2.0 * truth - 1.0, truth)
+    assert (exact.slope, exact.intercept, exact.r) == (pytest.approx(2.0), pytest.approx(-1.0), pytest.approx(1.0))
+
+
+def test_agreement_without_spread_is_nan_and_mismatched_input_is_refused():
+    assert math.isnan(agreement(np.array([1.0, 2.0]), np.array([3.0, 3.0])).slope)
+    assert math.isnan(agreement(np.array([1.0]), np.array([3.0])).r)
+    constant = agreement(np.array([4.0, 4.0, 4.0]), np.array([1.0, 2.0, 3.0]))
+    assert constant.slope == 0.0 and math.isnan(constant.r)
+    with pytest.raises(ValueError, match="alike"):
+        agreement(np.ones(3), np.ones(2))
 
 
 def test_cut_score_pools_trees_and_handles_empty_sets():

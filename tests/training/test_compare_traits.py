@@ -44,6 +44,11 @@ def test_a_view_counts_only_where_the_truth_and_every_reading_measure():
     assert [s["cases"] for s in by_size.values()] == [1, 1, 2]
     assert by_size[">=25 mm"]["bias"] == pytest.approx(-0.5)
     assert model_row["cd_l1_x1000"] == 2.0
+    # the model's paired diameters against the truth: (10, 11), (20, 18), (30, 29), (30, 30)
+    slope, intercept = np.polyfit([10.0, 20.0, 30.0, 30.0], [11.0, 18.0, 29.0, 30.0], 1)
+    fit = model_row["agreement"]["diameter_mm"]
+    assert (fit["cases"], fit["slope"], fit["intercept"]) == (4, pytest.approx(slope), pytest.approx(intercept))
+    assert scan_row["agreement"]["crotch_angle_deg"]["cases"] == 3
     (difference,) = result["differences"]
     assert (difference["a"], difference["b"]) == ("m", "scan")
     assert difference["diameter_mm"]["mean"] == pytest.approx(1.0 - 2.5)
