@@ -44,7 +44,8 @@ class Agreement:
 
     A slope under 1 is proportional bias: a reading with slope 0.5 gains only half a millimetre per
     millimetre of true diameter, which no mean error shows (it reads thin branches thick and thick ones thin).
-    nan where fewer than two cases were measured or the true values do not vary.
+    All nan where fewer than two cases were measured or the true values do not vary; r nan where the
+    measured values do not vary.
     """
 
     cases: int

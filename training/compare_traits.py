@@ -184,6 +184,10 @@ def _cell(summary: dict, scale: float | None = None) -> str:
     return f"{summary['mae']:.2f}{ratio}, {summary['bias']:+.2f}"
 
 
+def _fit_cell(fit: dict) -> str:
+    return f"{fit['slope']:.2f}, {fit['r']:.2f}" if np.isfinite(fit["slope"]) else "-"
+
+
 def _interval(difference: dict | None) -> str:
     if difference is None:
         return "-"
@@ -209,7 +213,7 @@ def comparison_markdown(result: dict, title: str) -> str:
         fit = row["agreement"]["diameter_mm"]
         angle = _cell(row["crotch_angle_deg"], scan["crotch_angle_deg"])
         lines.append(f"| {row['name']} | {_cell(row['diameter_mm'], scan['diameter_mm'])} | " + " | ".join(by_size)
-                     + f" | {fit['slope']:.2f}, {fit['r']:.2f} | {angle} | {row['cd_l1_x1000']:.2f} |")
+                     + f" | {_fit_cell(fit)} | {angle} | {row['cd_l1_x1000']:.2f} |")
     lines += ["", "Difference of absolute errors, a - b (negative: a reads closer to the truth), with its 95 % "
               "interval from resampling whole trees:", "",
               "| a - b | diameter (mm) | crotch angle (deg) |", "|---|---|---|"]

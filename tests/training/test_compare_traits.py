@@ -13,7 +13,7 @@ pytest.importorskip("torch")
 pytest.importorskip("onnxruntime")
 
 from real2sim.traits import BranchTraits  # noqa: E402
-from training.compare_traits import Readings, compare, main, model_label  # noqa: E402
+from training.compare_traits import Readings, compare, comparison_markdown, main, model_label  # noqa: E402
 from training import sim2real_report  # noqa: E402  (the module: pytest would collect its test_branches)
 from training.sim2real_report import load_report_config  # noqa: E402
 
@@ -49,6 +49,8 @@ def test_a_view_counts_only_where_the_truth_and_every_reading_measure():
     fit = model_row["agreement"]["diameter_mm"]
     assert (fit["cases"], fit["slope"], fit["intercept"]) == (4, pytest.approx(slope), pytest.approx(intercept))
     assert scan_row["agreement"]["crotch_angle_deg"]["cases"] == 3
+    r = np.corrcoef([10.0, 20.0, 30.0, 30.0], [11.0, 18.0, 29.0, 30.0])[0, 1]
+    assert f"| {slope:.2f}, {r:.2f} |" in comparison_markdown(result, "t")
     (difference,) = result["differences"]
     assert (difference["a"], difference["b"]) == ("m", "scan")
     assert difference["diameter_mm"]["mean"] == pytest.approx(1.0 - 2.5)
@@ -59,8 +61,11 @@ def test_models_are_compared_with_the_scan_and_with_the_first_model():
     branches = [_branch(f"t{i}", 0, 10.0, 50.0) for i in range(3)]
     readings = [Readings(name, np.full((3, 1), 10.0 + k), np.full((3, 1), 50.0 - k), np.zeros((3, 1)))
                 for k, name in enumerate(("scan", "a", "b"))]
-    pairs = [(d["a"], d["b"], d["diameter_mm"]["mean"]) for d in compare(readings, branches)["differences"]]
+    result = compare(readings, branches)
+    pairs = [(d["a"], d["b"], d["diameter_mm"]["mean"]) for d in result["differences"]]
     assert pairs == [("a", "scan", 1.0), ("b", "scan", 2.0), ("b", "a", 1.0)]
+    # every true diameter is 10 mm: no slope to fit, shown as "-"
+    assert "| a | 1.00, +1.00 | 1.00, +1.00 (3) | - | - | - | 1.00, -1.00 | 0.00 |" in comparison_markdown(result, "t")
 
 
 def test_a_readings_key_changes_with_the_files_it_reads(tmp_path):
