@@ -132,6 +132,17 @@ class ModelConfig:
     # weights averaged: ahead each time on that seed, but at seed 2 (run 47) it reads 0.84 mm further than
     # run 44 at epoch 14 and no closer than the seed-1 control at epochs 14 and 16, so it stays off.
     skeleton_centre_offset: bool = False
+    # False: off. True: each centre moves onto the axis of the circle that the scan's points around it fit
+    # (ops.slab_circle_fit: the points within skeleton_scan_circle_half_length along the centre's local
+    # axis and skeleton_scan_circle_reach across it, normalised units), skeleton_scan_circle_iterations
+    # times, and wherever a circle fits its radius replaces the head's. No gradient passes the circles (the
+    # skeleton losses still train the centres they start from). Why: near the junction the published
+    # centres lie about a radius off the axis and the head reads thick bases a fifth thin, where these
+    # circles read them within 5 % (session 38, docs/training.md). Needs skeleton_radius_head.
+    skeleton_scan_circle: bool = False
+    skeleton_scan_circle_half_length: float = 0.01
+    skeleton_scan_circle_reach: float = 0.06
+    skeleton_scan_circle_iterations: int = 2
     skeleton: bool = True
     denoise_queries: int = 64
     denoise_noise_std: float = 0.01  # AdaPoinTr's jitter on unit-sphere coordinates
@@ -173,6 +184,14 @@ class ModelConfig:
         if not 0 <= self.skeleton_radius_scan_neighbours <= self.input_points:
             problems.append(f"skeleton_radius_scan_neighbours {self.skeleton_radius_scan_neighbours} must be in "
                             f"0..input_points {self.input_points}")
+        if self.skeleton_scan_circle and not self.skeleton_radius_head:
+            problems.append("skeleton_scan_circle needs the radius head (skeleton_radius_head = true)")
+        if self.skeleton_scan_circle and not (self.skeleton_scan_circle_half_length > 0
+                                              and self.skeleton_scan_circle_reach > 0
+                                              and self.skeleton_scan_circle_iterations >= 1):
+            problems.append("skeleton_scan_circle needs half_length > 0, reach > 0 and iterations >= 1, got "
+                            f"{self.skeleton_scan_circle_half_length}, {self.skeleton_scan_circle_reach}, "
+                            f"{self.skeleton_scan_circle_iterations}")
         if self.skeleton_radius_scan_spread and not self.skeleton_radius_head:
             problems.append("skeleton_radius_scan_spread needs the radius head (skeleton_radius_head = true)")
         if self.skeleton_radius_scan_spread and not 3 <= self.skeleton_radius_scan_spread <= self.input_points:
@@ -636,6 +655,23 @@ def scan_log_spread(centres: torch.Tensor, scan: torch.Tensor, k: int) -> torch.
     return 0.5 * eigenvalues.clamp_min(SCAN_SPREAD_FLOOR).log()
 
 
+def onto_scan_circle(centres: torch.Tensor, scan: torch.Tensor, half_length: float, reach: float,
+                     iterations: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(B, K, 3) centres, (B, N, 3) scan -> (B, K, 3) shift onto their scan circles' axes, (B, K) radius, valid.
+
+    Each iteration fits ops.slab_circle_fit around the centres moved so far, across the centres' own
+    local axes (ops.local_axes, fixed at the start), and moves each centre with a valid fit by its shift;
+    radius and valid are the last iteration's (radius 0 where not valid). No gradient.
+    """
+    with torch.no_grad():
+        axes, _ = ops.local_axes(centres)
+        shift = torch.zeros_like(centres)
+        for _ in range(iterations):
+            radius, step, valid = ops.slab_circle_fit(scan, centres + shift, axes, half_length, reach)
+            shift = shift + step
+        return shift, radius, valid
+
+
 class SkeletonHead(nn.Module):
     """Point2Skeleton: K softmax weights over the Q coarse points give skeleton points and radii.
 
@@ -646,9 +682,12 @@ class SkeletonHead(nn.Module):
     point's pooled feature, the global feature, its place and log base_j (and, with
     config.skeleton_radius_scan_neighbours = k, the log distances to its k nearest scan points; with
     config.skeleton_radius_scan_spread = k, the log spread of its k nearest scan points, scan_log_spread).
-    The weights, place and base are detached, so the radius loss's gradient reaches neither the centres
-    nor the published radius directly; through q and the global feature it reaches the skeleton decoder
-    and the encoder, which the centres depend on too.
+    With config.skeleton_scan_circle each centre then moves onto the axis of the scan's circle around it
+    (onto_scan_circle), the base is taken from the moved centres, and wherever a circle fits its radius
+    replaces the head's (which the radius loss then trains only where none fits). The weights, place and
+    base are detached, so the radius loss's gradient reaches neither the centres nor the published radius
+    directly; through q and the global feature it reaches the skeleton decoder and the encoder, which
+    the centres depend on too.
     """
 
     # Only a guard against overflow on scans unlike the training data: a bound that training can reach
@@ -664,6 +703,9 @@ class SkeletonHead(nn.Module):
         self.radius_scale = None
         self.scan_neighbours = config.skeleton_radius_scan_neighbours
         self.scan_spread = config.skeleton_radius_scan_spread
+        self.scan_circle = config.skeleton_scan_circle
+        self.scan_circle_window = (config.skeleton_scan_circle_half_length, config.skeleton_scan_circle_reach,
+                                   config.skeleton_scan_circle_iterations)
         self.centre_offset = None
         if config.skeleton_centre_offset:
             self.centre_offset = mlp([config.global_dim + config.encoder_dim + 3, *config.skeleton_hidden, 3])
@@ -681,8 +723,8 @@ class SkeletonHead(nn.Module):
     def forward(self, global_feature, q, xyz, partial):
         """(B, G), q (B, Q, D), xyz (B, Q, 3) -> skeleton (B, K, 3), radii (B, K), weights (B, Q, K), base radii (B, K).
 
-        partial (B, N, 3), the input scan, is read only with config.skeleton_radius_scan_neighbours or
-        config.skeleton_radius_scan_spread.
+        partial (B, N, 3), the input scan, is read only with config.skeleton_radius_scan_neighbours,
+        config.skeleton_radius_scan_spread or config.skeleton_scan_circle.
         """
         expanded = global_feature.unsqueeze(1).expand(-1, q.shape[1], -1)
         weights = self.net(torch.cat([expanded, q, xyz], dim=-1)).softmax(dim=1)
@@ -690,13 +732,18 @@ class SkeletonHead(nn.Module):
         if self.centre_offset is not None:
             features = torch.cat([self._pooled_features(global_feature, q, weights), skeleton], dim=-1)
             skeleton = skeleton + self.CENTRE_OFFSET_LIMIT * torch.tanh(self.centre_offset(features))
+        circle = None
+        if self.scan_circle:
+            shift, *circle = onto_scan_circle(skeleton.detach(), partial.detach(), *self.scan_circle_window)
+            skeleton = skeleton + shift
         nearest = ops.square_distances(xyz, skeleton).amin(dim=-1).clamp_min(1e-12).sqrt()  # B Q
         base = (weights.transpose(1, 2) @ nearest.unsqueeze(-1)).squeeze(-1)
         if self.radius_scale is None:
             return skeleton, base, weights, base
         fixed = base.detach()
-        factor = self._radius_factor(global_feature, q, skeleton.detach(), weights.detach(), fixed, partial)
-        radii = fixed * factor
+        radii = fixed * self._radius_factor(global_feature, q, skeleton.detach(), weights.detach(), fixed, partial)
+        if circle is not None:
+            radii = torch.where(circle[1], circle[0], radii)
         return skeleton, radii, weights, base
 
     @staticmethod

@@ -49,9 +49,11 @@ __all__ = [
     "gather_points",
     "knn",
     "knn_index",
+    "local_axes",
     "nearest_neighbour",
     "neighbourhood_eigenvalues",
     "push_out_of_tube",
+    "slab_circle_fit",
     "square_distances",
     "surface_offsets",
     "symmetric_eigenvalues_3x3",
@@ -463,7 +465,7 @@ def _check_tube(points: Tensor, centres: Tensor, radii: Tensor) -> None:
         raise ValueError(f"radii must be {tuple(centres.shape[:2])}, got {tuple(radii.shape)}")
 
 
-def _local_axes(centres: Tensor) -> tuple[Tensor, Tensor]:
+def local_axes(centres: Tensor) -> tuple[Tensor, Tensor]:
     """(B, S, 3) centres -> (B, S, 3) unit axis toward each centre's nearest other centre, (B, S) that spacing."""
     order = torch.arange(centres.shape[1], device=centres.device)
     itself = order.unsqueeze(1) == order  # not torch.diag or a boolean eye: ONNX / onnxruntime lack them
@@ -485,7 +487,7 @@ def axis_offsets(points: Tensor, centres: Tensor, radii: Tensor, reach: float) -
     (B, N) index of the nearest centre, (B, N) near; the axis and near as in :func:`surface_offsets`."""
     _check_tube(points, centres, radii)
     s, r = centres.detach(), radii.detach()
-    axis, spacing = _local_axes(s)
+    axis, spacing = local_axes(s)
     index = _nearest_index(points.detach(), s, DEFAULT_CHUNK)
     perp_vector, along = _from_local_axis(points, s, axis, index)
     radius = r.gather(1, index)
@@ -516,7 +518,7 @@ def push_out_of_tube(points: Tensor, centres: Tensor, radii: Tensor) -> Tensor:
     (argmin), so it traces into an ONNX graph.
     """
     _check_tube(points, centres, radii)
-    axis, spacing = _local_axes(centres)
+    axis, spacing = local_axes(centres)
     with torch.no_grad():
         index = square_distances(points, centres).argmin(dim=2)  # (B, N)
     perp_vector, along = _from_local_axis(points, centres, axis, index)
@@ -525,3 +527,86 @@ def push_out_of_tube(points: Tensor, centres: Tensor, radii: Tensor) -> Tensor:
     inside = (perp < radius) & (along.abs() <= spacing.gather(1, index))
     outward = (radius - perp) / perp.clamp_min(1e-6)  # a point on the axis stays put, its gradient finite
     return points + torch.where(inside, outward, torch.zeros_like(outward)).unsqueeze(-1) * perp_vector
+
+
+def _plane_basis(axes: Tensor) -> tuple[Tensor, Tensor]:
+    """(..., 3) unit axes -> two (..., 3) unit vectors that complete each to a right-handed frame."""
+    x_like = axes[..., :1].abs() < 0.9  # a helper not parallel to the axis
+    helper = torch.where(x_like, torch.tensor([1.0, 0.0, 0.0], dtype=axes.dtype, device=axes.device),
+                         torch.tensor([0.0, 1.0, 0.0], dtype=axes.dtype, device=axes.device))
+    u = _cross(axes, helper.expand_as(axes))
+    u = u / _safe_sqrt((u ** 2).sum(-1, keepdim=True)).clamp_min(1e-12)
+    return u, _cross(axes, u)
+
+
+def _cross(a: Tensor, b: Tensor) -> Tensor:
+    # Written out: torch.cross traces to linalg_cross, which opset 17 lacks.
+    return torch.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                        a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                        a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], dim=-1)
+
+
+def _taper(distance: Tensor) -> Tensor:
+    """Weight 1 up to 0.8 of the window, falling linearly to 0 at its edge (distance 1)."""
+    return ((1.0 - distance) / SLAB_TAPER).clamp(0.0, 1.0)
+
+
+SLAB_TAPER = 0.2  # the outer part of slab_circle_fit's window over which its weights taper
+
+
+def slab_circle_fit(points: Tensor, centres: Tensor, axes: Tensor, half_length: float, reach: float,
+                    min_points: int = 8) -> tuple[Tensor, Tensor, Tensor]:
+    """Algebraic (Kasa) circle of the points in a slab around each centre, in the plane across its axis.
+
+    (B, N, 3) points, (B, K, 3) centres, (B, K, 3) unit axes -> (B, K) radius, (B, K, 3) shift from
+    the centre to the circle's centre (across the axis), (B, K) valid. The slab holds the points
+    within half_length of the centre along the axis and within reach of it across, weighted 1 but
+    over its outer fifth (SLAB_TAPER), where the weight falls to 0; a fit is valid with a total
+    weight of at least min_points, a non-singular system and a circle no wider than the slab's
+    reach (a near-flat patch fits a huge circle). Invalid fits give radius 0 and shift 0. Units
+    are the points'. A partial scan of a branch sees an arc of its circle, which the fit reads
+    without the mean distance's bias toward the scanned side. Arithmetic only (a 3x3 adjugate
+    solve), so it traces into an ONNX graph; no gradient is meant to pass it (callers detach).
+    """
+    _check_pair(points, centres, ("points", "centres"))
+    if axes.shape != centres.shape:
+        raise ValueError(f"axes must be {tuple(centres.shape)}, got {tuple(axes.shape)}")
+    if half_length <= 0 or reach <= 0:
+        raise ValueError(f"half_length and reach must be > 0, got {half_length}, {reach}")
+    u, v = _plane_basis(axes)
+    rel = points.unsqueeze(1) - centres.unsqueeze(2)  # (B, K, N, 3)
+    along = (rel * axes.unsqueeze(2)).sum(-1)
+    # In units of the reach, so the normal equations stay well scaled in float32.
+    x = (rel * u.unsqueeze(2)).sum(-1) / reach
+    y = (rel * v.unsqueeze(2)).sum(-1) / reach
+    # Weights taper to 0 over the slab's outer fifth, so that a point on its edge does not flip the fit
+    # (and torch and onnxruntime, which may round it to either side, agree).
+    w = (_taper(along.abs() / half_length) * _taper(_safe_sqrt(x * x + y * y))).to(points.dtype)
+    sw = w.sum(-1)
+    # About the slab's mean: the normal equations are then close to diagonal, and the float32
+    # solve agrees between torch and onnxruntime.
+    mean_x = (w * x).sum(-1) / sw.clamp_min(1.0)
+    mean_y = (w * y).sum(-1) / sw.clamp_min(1.0)
+    x, y = x - mean_x.unsqueeze(-1), y - mean_y.unsqueeze(-1)
+    z = x * x + y * y
+    # Least squares of 2 a x + 2 b y + c = x^2 + y^2; its normal equations M [a, b, c] = r.
+    sx, sy = (w * x).sum(-1), (w * y).sum(-1)
+    sxx, syy, sxy = (w * x * x).sum(-1), (w * y * y).sum(-1), (w * x * y).sum(-1)
+    sxz, syz, sz = (w * x * z).sum(-1), (w * y * z).sum(-1), (w * z).sum(-1)
+    m00, m01, m02, m11, m12, m22 = 4 * sxx, 4 * sxy, 2 * sx, 4 * syy, 2 * sy, sw
+    r0, r1, r2 = 2 * sxz, 2 * syz, sz
+    c00, c01, c02 = m11 * m22 - m12 * m12, m02 * m12 - m01 * m22, m01 * m12 - m02 * m11
+    c11, c12, c22 = m00 * m22 - m02 * m02, m01 * m02 - m00 * m12, m00 * m11 - m01 * m01
+    det = m00 * c00 + m01 * c01 + m02 * c02
+    # Relative to the matrix's scale (its diagonal), so the test does not depend on the point count.
+    scale = (m00 * m11 * m22).abs().clamp_min(1e-30)
+    solvable = det.abs() > 1e-9 * scale
+    safe_det = torch.where(solvable, det, torch.ones_like(det))
+    a = (c00 * r0 + c01 * r1 + c02 * r2) / safe_det
+    b = (c01 * r0 + c11 * r1 + c12 * r2) / safe_det
+    c = (c02 * r0 + c12 * r1 + c22 * r2) / safe_det
+    square = c + a * a + b * b
+    valid = solvable & (sw >= min_points) & (square > 0) & (square <= 1.0)
+    radius = torch.where(valid, reach * _safe_sqrt(square.clamp_min(0.0)), torch.zeros_like(square))
+    shift = reach * ((a + mean_x).unsqueeze(-1) * u + (b + mean_y).unsqueeze(-1) * v)
+    return radius, torch.where(valid.unsqueeze(-1), shift, torch.zeros_like(shift)), valid

@@ -153,6 +153,35 @@ def test_parity_with_a_skeleton_radius_head_that_has_learned(tmp_path, scan_inpu
     assert matched < PARITY, (plain, matched)
 
 
+def test_parity_with_centres_moved_onto_scan_circles(tmp_path):
+    config = _tiny_with(tmp_path, "skeleton_radius_head", skeleton_scan_circle=True,
+                        skeleton_scan_circle_half_length=0.1, skeleton_scan_circle_reach=0.3)
+    checkpoint, path = _exported_with_a_learned_head(tmp_path, config, "radius_scale")
+    state = torch.load(checkpoint, weights_only=True)
+    last = max((k for k in state["model"] if k.startswith("skeleton_head.net.") and k.endswith(".weight")),
+               key=lambda k: int(k.split(".")[2]))
+    # Peaked skeleton weights: random ones put all centres within 1e-4 of each other, where each
+    # centre's local axis (toward its nearest other centre) is rounding noise in either runtime.
+    state["model"][last].mul_(50.0)
+    torch.save(state, checkpoint)
+    export_checkpoint(checkpoint, path)
+    centres, published = _with_and_without_circle(checkpoint)
+    assert (centres - published).abs().amax() > 0.01  # the circles moved the exported centres
+    plain, matched = parity(checkpoint, path, 2)
+    assert matched < PARITY, (plain, matched)
+
+
+def _with_and_without_circle(checkpoint: Path) -> tuple[torch.Tensor, torch.Tensor]:
+    """The checkpoint's skeleton on two normalised inputs, with its centres moved onto scan circles and not."""
+    _, model, _ = load_model(checkpoint)
+    inputs = torch.from_numpy(normalised_inputs(model.config.input_points, 2))
+    with torch.no_grad():
+        moved = model(inputs)["skeleton"]
+        model.skeleton_head.scan_circle = False
+        model.skeleton_head.radius_scale = None
+        return moved, model(inputs)["skeleton"]
+
+
 def test_parity_with_a_skeleton_centre_offset_that_has_learned(tmp_path):
     config = _tiny_with(tmp_path, "skeleton_centre_offset")
     checkpoint, path = _exported_with_a_learned_head(tmp_path, config, "centre_offset")

@@ -15,6 +15,7 @@ from training.model import (  # noqa: E402
     ModelConfig,
     PointDiscriminator,
     count_parameters,
+    onto_scan_circle,
     scan_log_distances,
     scan_log_spread,
 )
@@ -346,7 +347,23 @@ def test_scan_log_spread_is_the_log_sqrt_of_the_neighbourhood_eigenvalues():
     assert torch.isfinite(scan_log_spread(centres, flat, 12)).all()
 
 
-@pytest.mark.parametrize("scan_input", SCAN_INPUTS)
+# A window that holds enough of _cloud's points (radius 0.1, 1.6 long, TINY.input_points) for a circle.
+SCAN_CIRCLE = {"skeleton_scan_circle": True, "skeleton_scan_circle_reach": 0.2,
+               "skeleton_scan_circle_half_length": 0.1}
+
+
+def _spread_skeleton(model: BranchCompletionModel) -> BranchCompletionModel:
+    """The model with peaked skeleton weights: its centres near single coarse points, not all at their mean.
+
+    Random weights put every centre within 1e-4 of the others, where each centre's local axis (toward
+    its nearest other centre) is rounding noise.
+    """
+    with torch.no_grad():
+        model.skeleton_head.net[-1].weight.mul_(50.0)
+    return model
+
+
+@pytest.mark.parametrize("scan_input", SCAN_INPUTS + [SCAN_CIRCLE])
 def test_skeleton_radius_head_sees_the_scan_only_with_a_scan_input(scan_input):
     partial = _cloud(2, TINY.input_points)
     moved = partial.clone()
@@ -359,6 +376,60 @@ def test_skeleton_radius_head_sees_the_scan_only_with_a_scan_input(scan_input):
         xyz = partial[:, :24]
         radii = [head(global_feature, q, xyz, scan)[1] for scan in (partial, moved)]
     assert torch.equal(radii[0], radii[1]) == (not scan_input)
+
+
+def _half_branch_scan(radius: float, count: int = 3000, seed: int = 0) -> torch.Tensor:
+    """(1, count, 3): the scanned half (20-160 degrees) of a branch of this radius along z, 0.4 long, 1 % noise."""
+    g = torch.Generator().manual_seed(seed)
+    angle = torch.deg2rad(20 + 140 * torch.rand(count, generator=g))
+    r = radius * (1 + 0.01 * torch.randn(count, generator=g))
+    along = 0.4 * torch.rand(count, generator=g) - 0.2
+    return torch.stack([r * torch.cos(angle), r * torch.sin(angle), along], -1)[None]
+
+
+def test_onto_scan_circle_moves_centres_a_radius_off_a_half_scanned_branch_onto_its_axis():
+    # The published centres sit toward the scanned side (convex combinations of coarse points that
+    # lean there); the circle of the scan's points around them leads back to the axis.
+    for radius in (0.01, 0.03):
+        z = torch.linspace(-0.1, 0.1, 21)
+        centres = torch.stack([torch.zeros_like(z), torch.full_like(z, radius), z], -1)[None]
+        shift, fitted, valid = onto_scan_circle(centres, _half_branch_scan(radius), 0.01, 0.06, 2)
+        assert valid.all()
+        moved = centres + shift
+        assert moved[0, :, :2].norm(dim=-1).amax() < 0.05 * radius
+        torch.testing.assert_close(fitted, torch.full_like(fitted, radius), rtol=0.03, atol=0.0)
+        torch.testing.assert_close(moved[..., 2], centres[..., 2])  # only across the axis
+
+
+def test_skeleton_scan_circle_moves_the_centres_without_a_gradient_and_gives_the_radii():
+    config = ModelConfig.tiny(skeleton_radius_head=True, **SCAN_CIRCLE)
+    headed = _model(config).eval()
+    plain = _spread_skeleton(_model(ModelConfig.tiny(skeleton_radius_head=True)).eval())
+    weights = plain.state_dict()
+    headed.load_state_dict(weights)  # the option adds no weights
+    partial = _cloud(2, TINY.input_points)
+    out, published = headed(partial), plain(partial)
+    moved = (out["skeleton"] - published["skeleton"]).norm(dim=-1)
+    assert moved.amax() > 1e-3
+    # Scan circles around the published centres moved them toward _cloud's axis (x = y = 0).
+    assert out["skeleton"][..., :2].norm(dim=-1).mean() < published["skeleton"][..., :2].norm(dim=-1).mean()
+    # Each circle's radius where one fits.
+    window = (config.skeleton_scan_circle_half_length, config.skeleton_scan_circle_reach,
+              config.skeleton_scan_circle_iterations)
+    _, circle_radius, valid = onto_scan_circle(published["skeleton"].detach(), partial, *window)
+    assert valid.any()
+    torch.testing.assert_close(out["skeleton_radii"][valid], circle_radius[valid])
+    # A slab too thin to hold a circle's points: no centre moves, and the radii are the published ones.
+    thin = _model(ModelConfig.tiny(skeleton_radius_head=True, **{**SCAN_CIRCLE,
+                                                                 "skeleton_scan_circle_half_length": 1e-5}))
+    thin.eval().load_state_dict(weights)
+    with torch.no_grad():
+        unmoved = thin(partial)
+    for name in ("skeleton", "skeleton_radii"):
+        torch.testing.assert_close(unmoved[name], published[name])
+    grad_moved = torch.autograd.grad(out["skeleton"].sum(), headed.skeleton_head.net[0].weight)[0]
+    grad_published = torch.autograd.grad(published["skeleton"].sum(), plain.skeleton_head.net[0].weight)[0]
+    torch.testing.assert_close(grad_moved, grad_published)  # the shift adds no gradient
 
 
 def test_radius_loss_trains_the_radius_head_not_where_the_skeleton_points_sit():
@@ -446,6 +517,10 @@ def test_config_validation_and_round_trip():
         ModelConfig.tiny(skeleton_radius_head=True, skeleton_radius_scan_neighbours=-1)
     with pytest.raises(ValueError, match="scan_spread needs the radius head"):
         ModelConfig.tiny(skeleton_radius_scan_spread=16)
+    with pytest.raises(ValueError, match="scan_circle needs the radius head"):
+        ModelConfig.tiny(skeleton_scan_circle=True)
+    with pytest.raises(ValueError, match="reach > 0 and iterations >= 1"):
+        ModelConfig.tiny(skeleton_radius_head=True, skeleton_scan_circle=True, skeleton_scan_circle_iterations=0)
     with pytest.raises(ValueError, match="must be 0 or in 3..input_points"):
         ModelConfig.tiny(skeleton_radius_head=True, skeleton_radius_scan_spread=2)
     paper = ModelConfig.paper()

@@ -633,3 +633,84 @@ def test_neighbourhood_eigenvalues_of_a_scanned_half_cylinder_grow_with_its_radi
         across, depth = np.sqrt(eigenvalues[:, 1]), np.sqrt(eigenvalues[:, 2])
         np.testing.assert_allclose(across, radius * np.sqrt(0.5), rtol=0.05)
         np.testing.assert_allclose(depth, radius * np.sqrt(0.5 - 4.0 / np.pi ** 2), rtol=0.05)
+
+
+# ---- circle of the points in a slab across an axis -------------------------------------
+
+def np_slab_circle(points, centre, axis, half_length, reach, min_points):
+    """Brute force: the slab's weighted points in an explicit plane basis, circle by lstsq; None if not valid."""
+    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(axis, helper)
+    u /= np.linalg.norm(u)
+    v = np.cross(axis, u)
+    rel = points - centre
+    x, y, along = rel @ u, rel @ v, rel @ axis
+    taper = ops.SLAB_TAPER
+    weight = (np.clip((1 - np.abs(along) / half_length) / taper, 0, 1)
+              * np.clip((1 - np.hypot(x, y) / reach) / taper, 0, 1))
+    if weight.sum() < min_points:
+        return None
+    root = np.sqrt(weight)  # weighted least squares: each row scaled by the square root of its weight
+    design = np.stack([2 * x, 2 * y, np.ones_like(x)], 1) * root[:, None]
+    (a, b, c), *_ = np.linalg.lstsq(design, (x * x + y * y) * root, rcond=None)
+    radius = np.sqrt(c + a * a + b * b)
+    return (radius, a * u + b * v) if radius <= reach else None
+
+
+def noisy_arc(rng, radius, start_deg, end_deg, count, half_length, noise):
+    angle = np.deg2rad(rng.uniform(start_deg, end_deg, count))
+    r = radius + rng.normal(0.0, noise, count)
+    return np.stack([r * np.cos(angle), r * np.sin(angle), rng.uniform(-half_length, half_length, count)], 1)
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_slab_circle_fit_matches_numpy(dtype):
+    rng = np.random.default_rng(5)
+    surface = noisy_arc(rng, 0.03, 0, 200, 300, 0.05, 0.002)
+    centres = np.array([[0.01, -0.005, 0.0], [0.0, 0.01, 0.03], [0.0, 0.0, 0.5], [0.005, 0.0, -0.02]])
+    axes = np.array([[0.0, 0.0, 1.0], [0.1, 0.0, 1.0], [0.0, 0.0, 1.0], [0.95, 0.0, 0.3]])
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    radius, shift, valid = ops.slab_circle_fit(
+        torch.from_numpy(surface[None]).to(dtype), torch.from_numpy(centres[None]).to(dtype),
+        torch.from_numpy(axes[None]).to(dtype), half_length=0.01, reach=0.06)
+    atol = 1e-4 if dtype == torch.float32 else 1e-9
+    for k in range(len(centres)):
+        want = np_slab_circle(surface, centres[k], axes[k], 0.01, 0.06, 8)
+        assert bool(valid[0, k]) == (want is not None)
+        if want is None:
+            assert float(radius[0, k]) == 0.0 and not shift[0, k].any()
+        else:
+            np.testing.assert_allclose(float(radius[0, k]), want[0], atol=atol)
+            np.testing.assert_allclose(shift[0, k].double().numpy(), want[1], atol=atol)
+    assert not bool(valid[0, 2])  # no point within 1 cm of z = 0.5
+
+
+def test_slab_circle_fit_finds_the_axis_of_a_scanned_half_branch_from_off_axis_centres():
+    # A partial scan sees about half of a branch's circle. From centres a radius off the axis, the
+    # fit still reads the radius (within the scan noise) and its shift leads back to the axis.
+    rng = np.random.default_rng(2)
+    for true_radius in (0.01, 0.02, 0.04):
+        surface = noisy_arc(rng, true_radius, 10, 170, 2000, 0.1, 0.0005)
+        centres = np.array([[0.0, true_radius, 0.0], [true_radius, 0.0, 0.02], [0.0, 0.0, -0.04]])
+        radius, shift, valid = ops.slab_circle_fit(
+            torch.from_numpy(surface[None]), torch.from_numpy(centres[None]),
+            torch.tensor([[[0.0, 0.0, 1.0]] * 3], dtype=torch.float64), half_length=0.01, reach=0.1)
+        assert valid.all()
+        np.testing.assert_allclose(radius[0].numpy(), true_radius, rtol=0.03)
+        on_axis = centres + shift[0].numpy()
+        np.testing.assert_allclose(on_axis[:, :2], 0.0, atol=0.05 * true_radius)
+        np.testing.assert_allclose(shift[0, :, 2].numpy(), 0.0, atol=1e-12)  # the shift is across the axis
+
+
+def test_slab_circle_fit_rejects_too_few_points_a_flat_patch_and_bad_arguments():
+    rng = np.random.default_rng(4)
+    flat = np.stack([rng.uniform(-0.05, 0.05, 400), np.full(400, 0.02), rng.uniform(-0.01, 0.01, 400)], 1)
+    few = noisy_arc(rng, 0.02, 0, 180, 7, 0.01, 0.0)
+    centre, axis = torch.zeros(1, 1, 3, dtype=torch.float64), torch.tensor([[[0.0, 0.0, 1.0]]], dtype=torch.float64)
+    for points in (flat, few):
+        radius, shift, valid = ops.slab_circle_fit(torch.from_numpy(points[None]), centre, axis, 0.01, 0.06)
+        assert not valid.any() and float(radius) == 0.0 and not shift.any()
+    with pytest.raises(ValueError, match="axes must be"):
+        ops.slab_circle_fit(torch.zeros(1, 9, 3), torch.zeros(1, 2, 3), torch.zeros(1, 3, 3), 0.01, 0.06)
+    with pytest.raises(ValueError, match="must be > 0"):
+        ops.slab_circle_fit(torch.zeros(1, 9, 3), torch.zeros(1, 2, 3), torch.zeros(1, 2, 3), 0.0, 0.06)
