@@ -534,24 +534,17 @@ def _plane_basis(axes: Tensor) -> tuple[Tensor, Tensor]:
     x_like = axes[..., :1].abs() < 0.9  # a helper not parallel to the axis
     helper = torch.where(x_like, torch.tensor([1.0, 0.0, 0.0], dtype=axes.dtype, device=axes.device),
                          torch.tensor([0.0, 1.0, 0.0], dtype=axes.dtype, device=axes.device))
-    u = _cross(axes, helper.expand_as(axes))
+    u = torch.cross(axes, helper.expand_as(axes), dim=-1)
     u = u / _safe_sqrt((u ** 2).sum(-1, keepdim=True)).clamp_min(1e-12)
-    return u, _cross(axes, u)
-
-
-def _cross(a: Tensor, b: Tensor) -> Tensor:
-    # Written out: torch.cross traces to linalg_cross, which opset 17 lacks.
-    return torch.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-                        a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                        a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], dim=-1)
-
-
-def _taper(distance: Tensor) -> Tensor:
-    """Weight 1 up to 0.8 of the window, falling linearly to 0 at its edge (distance 1)."""
-    return ((1.0 - distance) / SLAB_TAPER).clamp(0.0, 1.0)
+    return u, torch.cross(axes, u, dim=-1)
 
 
 SLAB_TAPER = 0.2  # the outer part of slab_circle_fit's window over which its weights taper
+
+
+def _taper(distance: Tensor) -> Tensor:
+    """Weight 1 up to 1 - SLAB_TAPER of the window, falling linearly to 0 at its edge (distance 1)."""
+    return ((1.0 - distance) / SLAB_TAPER).clamp(0.0, 1.0)
 
 
 def slab_circle_fit(points: Tensor, centres: Tensor, axes: Tensor, half_length: float, reach: float,
@@ -583,8 +576,7 @@ def slab_circle_fit(points: Tensor, centres: Tensor, axes: Tensor, half_length: 
     # (and torch and onnxruntime, which may round it to either side, agree).
     w = (_taper(along.abs() / half_length) * _taper(_safe_sqrt(x * x + y * y))).to(points.dtype)
     sw = w.sum(-1)
-    # About the slab's mean: the normal equations are then close to diagonal, and the float32
-    # solve agrees between torch and onnxruntime.
+    # About the slab's mean, so the normal equations are close to diagonal (well conditioned in float32).
     mean_x = (w * x).sum(-1) / sw.clamp_min(1.0)
     mean_y = (w * y).sum(-1) / sw.clamp_min(1.0)
     x, y = x - mean_x.unsqueeze(-1), y - mean_y.unsqueeze(-1)
