@@ -732,9 +732,10 @@ class SkeletonHead(nn.Module):
         if self.centre_offset is not None:
             features = torch.cat([self._pooled_features(global_feature, q, weights), skeleton], dim=-1)
             skeleton = skeleton + self.CENTRE_OFFSET_LIMIT * torch.tanh(self.centre_offset(features))
-        circle = None
+        circle_valid = None
         if self.scan_circle:
-            shift, *circle = onto_scan_circle(skeleton.detach(), partial.detach(), *self.scan_circle_window)
+            shift, circle_radius, circle_valid = onto_scan_circle(skeleton.detach(), partial.detach(),
+                                                                  *self.scan_circle_window)
             skeleton = skeleton + shift
         nearest = ops.square_distances(xyz, skeleton).amin(dim=-1).clamp_min(1e-12).sqrt()  # B Q
         base = (weights.transpose(1, 2) @ nearest.unsqueeze(-1)).squeeze(-1)
@@ -742,8 +743,8 @@ class SkeletonHead(nn.Module):
             return skeleton, base, weights, base
         fixed = base.detach()
         radii = fixed * self._radius_factor(global_feature, q, skeleton.detach(), weights.detach(), fixed, partial)
-        if circle is not None:
-            radii = torch.where(circle[1], circle[0], radii)
+        if circle_valid is not None:
+            radii = torch.where(circle_valid, circle_radius, radii)
         return skeleton, radii, weights, base
 
     @staticmethod
