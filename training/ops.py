@@ -558,8 +558,8 @@ def slab_circle_fit(points: Tensor, centres: Tensor, axes: Tensor, half_length: 
     weight of at least min_points, a non-singular system and a circle no wider than the slab's
     reach (a near-flat patch fits a huge circle). Invalid fits give radius 0 and shift 0. Units
     are the points'. A partial scan of a branch sees an arc of its circle, which the fit reads
-    without the mean distance's bias toward the scanned side. Arithmetic only (a 3x3 adjugate
-    solve), so it traces into an ONNX graph; no gradient is meant to pass it (callers detach).
+    without the mean distance's bias toward the scanned side. Arithmetic only (about the slab's
+    mean, a 2x2 solve), so it traces into an ONNX graph; no gradient is meant to pass it (callers detach).
     """
     _check_pair(points, centres, ("points", "centres"))
     if axes.shape != centres.shape:
@@ -576,28 +576,21 @@ def slab_circle_fit(points: Tensor, centres: Tensor, axes: Tensor, half_length: 
     # (and torch and onnxruntime, which may round it to either side, agree).
     w = (_taper(along.abs() / half_length) * _taper(_safe_sqrt(x * x + y * y))).to(points.dtype)
     sw = w.sum(-1)
-    # About the slab's mean, so the normal equations are close to diagonal (well conditioned in float32).
+    # About the slab's weighted mean, the least squares of 2 a x + 2 b y + c = x^2 + y^2 separate:
+    # c is the mean of x^2 + y^2, and (a, b) solve a 2x2 system (better conditioned in float32, too).
     mean_x = (w * x).sum(-1) / sw.clamp_min(1.0)
     mean_y = (w * y).sum(-1) / sw.clamp_min(1.0)
     x, y = x - mean_x.unsqueeze(-1), y - mean_y.unsqueeze(-1)
     z = x * x + y * y
-    # Least squares of 2 a x + 2 b y + c = x^2 + y^2; its normal equations M [a, b, c] = r.
-    sx, sy = (w * x).sum(-1), (w * y).sum(-1)
     sxx, syy, sxy = (w * x * x).sum(-1), (w * y * y).sum(-1), (w * x * y).sum(-1)
-    sxz, syz, sz = (w * x * z).sum(-1), (w * y * z).sum(-1), (w * z).sum(-1)
-    m00, m01, m02, m11, m12, m22 = 4 * sxx, 4 * sxy, 2 * sx, 4 * syy, 2 * sy, sw
-    r0, r1, r2 = 2 * sxz, 2 * syz, sz
-    c00, c01, c02 = m11 * m22 - m12 * m12, m02 * m12 - m01 * m22, m01 * m12 - m02 * m11
-    c11, c12, c22 = m00 * m22 - m02 * m02, m01 * m02 - m00 * m12, m00 * m11 - m01 * m01
-    det = m00 * c00 + m01 * c01 + m02 * c02
-    # Relative to the matrix's scale (its diagonal), so the test does not depend on the point count.
-    scale = (m00 * m11 * m22).abs().clamp_min(1e-30)
-    solvable = det.abs() > 1e-9 * scale
+    sxz, syz = (w * x * z).sum(-1), (w * y * z).sum(-1)
+    det = sxx * syy - sxy * sxy
+    # Relative to the diagonal's product, so the test does not depend on the point count.
+    solvable = det > 1e-9 * (sxx * syy).clamp_min(1e-30)
     safe_det = torch.where(solvable, det, torch.ones_like(det))
-    a = (c00 * r0 + c01 * r1 + c02 * r2) / safe_det
-    b = (c01 * r0 + c11 * r1 + c12 * r2) / safe_det
-    c = (c02 * r0 + c12 * r1 + c22 * r2) / safe_det
-    square = c + a * a + b * b
+    a = (sxz * syy - syz * sxy) / (2.0 * safe_det)
+    b = (syz * sxx - sxz * sxy) / (2.0 * safe_det)
+    square = (w * z).sum(-1) / sw.clamp_min(1e-12) + a * a + b * b
     valid = solvable & (sw >= min_points) & (square > 0) & (square <= 1.0)
     radius = torch.where(valid, reach * _safe_sqrt(square.clamp_min(0.0)), torch.zeros_like(square))
     shift = reach * ((a + mean_x).unsqueeze(-1) * u + (b + mean_y).unsqueeze(-1) * v)
