@@ -1,6 +1,11 @@
 """Export a training checkpoint to ONNX for onnx_export.runtime (Blender) and any onnxruntime.
 
     python -m onnx_export.export --checkpoint RUN/best.pt --out model.onnx [--opset 17] [--data DIR]
+                                 [--model-setting KEY=VALUE ...]
+
+--model-setting replaces a [model] value of the checkpoint's config (a TOML value), for the settings that
+add no weights: ``--model-setting skeleton_scan_circle=true`` reads a checkpoint trained without the
+scan circles with them. A setting that changes the weights is refused by the strict load.
 
 The graph: input ``partial`` (batch, input_points, 3) float32 in normalised units (DESIGN 4.3;
 real2sim.normalization), outputs ``coarse`` (batch, Q, 3), ``dense`` (batch, dense_points, 3) and,
@@ -27,6 +32,7 @@ import io
 import json
 import sys
 import time
+import tomllib
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -94,8 +100,23 @@ def _data_folder(state: dict, data: Path | None) -> Path | None:
     return None
 
 
-def load_model(checkpoint: Path):
-    """(TrainingConfig, BranchCompletionModel in eval mode, checkpoint state) from a checkpoint, loaded strictly."""
+def parse_model_setting(text: str) -> tuple[str, object]:
+    """(key, value) of a KEY=VALUE model setting, VALUE read as TOML; ExportError when it is not that."""
+    key, equals, value = text.partition("=")
+    if not equals or not key.strip():
+        raise ExportError(f"model setting {text!r}: expected KEY=VALUE, e.g. skeleton_scan_circle=true")
+    try:
+        return key.strip(), tomllib.loads(f"value = {value.strip()}")["value"]
+    except tomllib.TOMLDecodeError:
+        raise ExportError(f"model setting {text!r}: {value.strip()!r} is not a TOML value "
+                          "(true, 0.06, 2, \"text\")") from None
+
+
+def load_model(checkpoint: Path, model_settings: dict | None = None):
+    """(TrainingConfig, BranchCompletionModel in eval mode, checkpoint state) from a checkpoint, loaded strictly.
+
+    model_settings replace [model] values of the checkpoint's config (the state keeps the saved config).
+    """
     from training.config import config_from_checkpoint
     from training.model import BranchCompletionModel
     from training.train import read_checkpoint, load_weights
@@ -104,16 +125,21 @@ def load_model(checkpoint: Path):
     saved = state.get("config")
     if not isinstance(saved, dict):
         raise ExportError(f"{checkpoint}: the checkpoint holds no training config")
+    if model_settings:
+        saved = {**saved, "model": {**saved.get("model", {}), **model_settings}}
     config = config_from_checkpoint(saved, str(checkpoint))
     model = BranchCompletionModel(config.model)
     load_weights(model, state["model"], str(checkpoint))
     return config, model.eval(), state
 
 
-def _metadata(config, state: dict, checkpoint: Path, outputs: tuple[str, ...], fingerprint: str) -> dict[str, str]:
+def _metadata(config, state: dict, checkpoint: Path, outputs: tuple[str, ...], fingerprint: str,
+              model_settings: dict) -> dict[str, str]:
     m = config.model
     checkpoint_info = {"file": Path(checkpoint).name, "sha256": hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest(),
                        "stage": state.get("stage"), "epoch": state.get("epoch")}
+    if model_settings:  # training_config is the config exported; these say where it differs from the checkpoint's
+        checkpoint_info["model_settings"] = model_settings
     values = {
         "format_version": str(FORMAT_VERSION),
         "model_version": real2sim.__version__,
@@ -148,14 +174,15 @@ def _static_output_shapes(proto, model_config) -> None:
             dim.dim_value = size
 
 
-def export_checkpoint(checkpoint: Path, out: Path, opset: int = DEFAULT_OPSET, data: Path | None = None) -> ExportResult:
-    """Export a checkpoint to an ONNX file (see the module docstring); returns what was written."""
+def export_checkpoint(checkpoint: Path, out: Path, opset: int = DEFAULT_OPSET, data: Path | None = None,
+                      model_settings: dict | None = None) -> ExportResult:
+    """Export a checkpoint to an ONNX file (see the module docstring; model_settings: as load_model's)."""
     import onnx
 
     if opset < MIN_OPSET:
         raise ExportError(f"opset {opset} is below {MIN_OPSET}, the lowest the model's operators need")
     start = time.perf_counter()
-    config, model, state = load_model(checkpoint)
+    config, model, state = load_model(checkpoint, model_settings)
     fingerprint = training_data_fingerprint(_data_folder(state, data))
     outputs = OUTPUT_NAMES if config.model.skeleton else OUTPUT_NAMES[:2]
     wrapper = _Outputs(model, outputs).eval()
@@ -177,7 +204,7 @@ def export_checkpoint(checkpoint: Path, out: Path, opset: int = DEFAULT_OPSET, d
     if foreign:
         raise ExportError(f"the exported graph uses non-standard operator domains {foreign}")
     _static_output_shapes(proto, config.model)
-    metadata = _metadata(config, state, Path(checkpoint), outputs, fingerprint)
+    metadata = _metadata(config, state, Path(checkpoint), outputs, fingerprint, dict(model_settings or {}))
     del proto.metadata_props[:]
     for key, value in metadata.items():
         entry = proto.metadata_props.add()
@@ -197,12 +224,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True, help="the .onnx file to write")
     parser.add_argument("--opset", type=int, default=DEFAULT_OPSET, help=f"ONNX opset, >= {MIN_OPSET} (default {DEFAULT_OPSET})")
     parser.add_argument("--data", type=Path, help="the training dataset folder, to fingerprint its manifest.json")
+    parser.add_argument("--model-setting", action="append", default=[], metavar="KEY=VALUE",
+                        help="replace a [model] value of the checkpoint's config that adds no weights "
+                             "(repeatable), e.g. skeleton_scan_circle=true")
     args = parser.parse_args(argv)
     from training.config import ConfigError
     from training.train import CheckpointError
 
     try:
-        result = export_checkpoint(args.checkpoint, args.out, args.opset, args.data)
+        settings = dict(parse_model_setting(text) for text in args.model_setting)
+        result = export_checkpoint(args.checkpoint, args.out, args.opset, args.data, settings)
     except (ExportError, CheckpointError, ConfigError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1

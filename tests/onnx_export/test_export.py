@@ -157,18 +157,66 @@ def test_parity_with_centres_moved_onto_scan_circles(tmp_path):
     config = _tiny_with(tmp_path, "skeleton_radius_head", skeleton_scan_circle=True,
                         skeleton_scan_circle_half_length=0.1, skeleton_scan_circle_reach=0.3)
     checkpoint, path = _exported_with_a_learned_head(tmp_path, config, "radius_scale")
-    state = torch.load(checkpoint, weights_only=True)
-    last = max((k for k in state["model"] if k.startswith("skeleton_head.net.") and k.endswith(".weight")),
-               key=lambda k: int(k.split(".")[2]))
-    # Peaked skeleton weights: random ones put all centres within 1e-4 of each other, where each
-    # centre's local axis (toward its nearest other centre) is rounding noise in either runtime.
-    state["model"][last].mul_(50.0)
-    torch.save(state, checkpoint)
+    _peak_skeleton_weights(checkpoint)
     export_checkpoint(checkpoint, path)
     centres, published = _with_and_without_circle(checkpoint)
     assert (centres - published).abs().amax() > 0.01  # the circles moved the exported centres
     plain, matched = parity(checkpoint, path, 2)
     assert matched < PARITY, (plain, matched)
+
+
+def _peak_skeleton_weights(checkpoint: Path) -> None:
+    """Scale the last layer of the checkpoint's skeleton weight net by 50, in place.
+
+    Random weights put all centres within 1e-4 of each other, where each centre's local axis
+    (toward its nearest other centre) is rounding noise in either runtime.
+    """
+    state = torch.load(checkpoint, weights_only=True)
+    last = max((k for k in state["model"] if k.startswith("skeleton_head.net.") and k.endswith(".weight")),
+               key=lambda k: int(k.split(".")[2]))
+    state["model"][last].mul_(50.0)
+    torch.save(state, checkpoint)
+
+
+def test_model_setting_reads_a_checkpoint_with_scan_circles(tmp_path):
+    checkpoint, plain_path = _exported_with_a_learned_head(tmp_path, _tiny_with(tmp_path, "skeleton_radius_head"),
+                                                           "radius_scale")
+    _peak_skeleton_weights(checkpoint)
+    export_checkpoint(checkpoint, plain_path)
+    circles_path = tmp_path / "circles.onnx"
+    settings = ["skeleton_scan_circle=true", "skeleton_scan_circle_half_length=0.1",
+                "skeleton_scan_circle_reach = 0.3"]
+    assert main(["--checkpoint", str(checkpoint), "--out", str(circles_path),
+                 *(f"--model-setting={text}" for text in settings)]) == 0
+    props = {p.key: p.value for p in onnx.load(str(circles_path)).metadata_props}
+    exported = json.loads(props[META["training_config"]])["model"]
+    assert exported["skeleton_scan_circle"] is True and exported["skeleton_scan_circle_reach"] == 0.3
+    assert json.loads(props[META["checkpoint"]])["model_settings"] == {
+        "skeleton_scan_circle": True, "skeleton_scan_circle_half_length": 0.1, "skeleton_scan_circle_reach": 0.3}
+    assert not torch.load(checkpoint, weights_only=True)["config"]["model"].get("skeleton_scan_circle", False)
+    _, model, _ = load_model(checkpoint, {"skeleton_scan_circle": True, "skeleton_scan_circle_half_length": 0.1,
+                                          "skeleton_scan_circle_reach": 0.3})
+    x = normalised_inputs(model.config.input_points, 2)
+    plain = BranchCompleter(plain_path, threads=2).run_normalised(x)["skeleton"]
+    circles = BranchCompleter(circles_path, threads=2).run_normalised(x)["skeleton"]
+    with torch.no_grad():
+        eager = model(torch.from_numpy(x))["skeleton"].numpy()
+    assert np.abs(circles - plain).max() > 0.01  # the circles moved the centres of the same weights
+    assert np.abs(circles - eager).max() < PARITY
+
+
+@pytest.mark.parametrize("setting, problem", [
+    ("skeleton_scan_circle", "expected KEY=VALUE"),
+    ("skeleton_scan_circle=yes", "not a TOML value"),
+    ("no_such_setting=1", "unknown key"),
+    ("skeleton_centre_offset=true", "missing"),  # adds weights the checkpoint lacks
+])
+def test_model_setting_is_refused_with_its_problem(tiny_export, tmp_path, capsys, setting, problem):
+    checkpoint, _ = tiny_export
+    assert main(["--checkpoint", str(checkpoint), "--out", str(tmp_path / "x.onnx"),
+                 "--model-setting", setting]) == 1
+    assert problem in capsys.readouterr().err
+    assert not (tmp_path / "x.onnx").exists()
 
 
 def _with_and_without_circle(checkpoint: Path) -> tuple[torch.Tensor, torch.Tensor]:
