@@ -142,6 +142,10 @@ class ModelConfig:
     skeleton_scan_circle: bool = False
     skeleton_scan_circle_half_length: float = 0.01
     skeleton_scan_circle_reach: float = 0.06
+    # Wider reaches tried in turn, from the same start, for the centres that no narrower one fits a
+    # circle around: a thick branch's circle is wider than skeleton_scan_circle_reach, and a wide window
+    # around a thin one takes in its neighbours' points and reads it thick (session 39, docs/training.md).
+    skeleton_scan_circle_wider_reaches: tuple[float, ...] = ()
     skeleton_scan_circle_iterations: int = 2
     skeleton: bool = True
     denoise_queries: int = 64
@@ -192,6 +196,10 @@ class ModelConfig:
             problems.append("skeleton_scan_circle needs half_length > 0, reach > 0 and iterations >= 1, got "
                             f"{self.skeleton_scan_circle_half_length}, {self.skeleton_scan_circle_reach}, "
                             f"{self.skeleton_scan_circle_iterations}")
+        reaches = (self.skeleton_scan_circle_reach, *self.skeleton_scan_circle_wider_reaches)
+        if any(wider <= narrower for narrower, wider in zip(reaches, reaches[1:])):
+            problems.append(f"skeleton_scan_circle_wider_reaches {self.skeleton_scan_circle_wider_reaches} must "
+                            f"each be wider than the last, from skeleton_scan_circle_reach {reaches[0]}")
         if self.skeleton_radius_scan_spread and not self.skeleton_radius_head:
             problems.append("skeleton_radius_scan_spread needs the radius head (skeleton_radius_head = true)")
         if self.skeleton_radius_scan_spread and not 3 <= self.skeleton_radius_scan_spread <= self.input_points:
@@ -655,21 +663,36 @@ def scan_log_spread(centres: torch.Tensor, scan: torch.Tensor, k: int) -> torch.
     return 0.5 * eigenvalues.clamp_min(SCAN_SPREAD_FLOOR).log()
 
 
-def onto_scan_circle(centres: torch.Tensor, scan: torch.Tensor, half_length: float, reach: float,
+def onto_scan_circle(centres: torch.Tensor, scan: torch.Tensor, half_length: float, reaches: tuple[float, ...],
                      iterations: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(B, K, 3) centres, (B, N, 3) scan -> (B, K, 3) shift onto their scan circles' axes, (B, K) radius, valid.
 
     Each iteration fits ops.slab_circle_fit around the centres moved so far, across the centres' own
     local axes (ops.local_axes, fixed at the start), and moves each centre with a valid fit by its shift;
-    radius and valid are the last iteration's (radius 0 where not valid). No gradient.
+    radius and valid are the last iteration's (radius 0 where not valid). Each further reach (widening)
+    starts again from the centres, and gives its shift and radius to the centres that it fits and no
+    narrower reach did. No gradient.
     """
     with torch.no_grad():
         axes, _ = ops.local_axes(centres)
-        shift = torch.zeros_like(centres)
-        for _ in range(iterations):
-            radius, step, valid = ops.slab_circle_fit(scan, centres + shift, axes, half_length, reach)
-            shift = shift + step
+        shift, radius, valid = _onto_scan_circle_within(centres, scan, axes, half_length, reaches[0], iterations)
+        for reach in reaches[1:]:
+            wider_shift, wider_radius, wider_valid = _onto_scan_circle_within(centres, scan, axes, half_length, reach,
+                                                                              iterations)
+            taken = wider_valid & ~valid
+            shift = torch.where(taken.unsqueeze(-1), wider_shift, shift)
+            radius = torch.where(taken, wider_radius, radius)
+            valid = valid | wider_valid
         return shift, radius, valid
+
+
+def _onto_scan_circle_within(centres, scan, axes, half_length: float, reach: float, iterations: int):
+    """onto_scan_circle at one reach, along the given (B, K, 3) axes."""
+    shift = torch.zeros_like(centres)
+    for _ in range(iterations):
+        radius, step, valid = ops.slab_circle_fit(scan, centres + shift, axes, half_length, reach)
+        shift = shift + step
+    return shift, radius, valid
 
 
 class SkeletonHead(nn.Module):
@@ -704,7 +727,8 @@ class SkeletonHead(nn.Module):
         self.scan_neighbours = config.skeleton_radius_scan_neighbours
         self.scan_spread = config.skeleton_radius_scan_spread
         self.scan_circle = config.skeleton_scan_circle
-        self.scan_circle_window = (config.skeleton_scan_circle_half_length, config.skeleton_scan_circle_reach,
+        self.scan_circle_window = (config.skeleton_scan_circle_half_length,
+                                   (config.skeleton_scan_circle_reach, *config.skeleton_scan_circle_wider_reaches),
                                    config.skeleton_scan_circle_iterations)
         self.centre_offset = None
         if config.skeleton_centre_offset:

@@ -185,17 +185,17 @@ def test_model_setting_reads_a_checkpoint_with_scan_circles(tmp_path):
     export_checkpoint(checkpoint, plain_path)
     circles_path = tmp_path / "circles.onnx"
     settings = ["skeleton_scan_circle=true", "skeleton_scan_circle_half_length=0.1",
-                "skeleton_scan_circle_reach = 0.3"]
+                "skeleton_scan_circle_reach = 0.3", "skeleton_scan_circle_wider_reaches=[0.5]"]
+    expected = {"skeleton_scan_circle": True, "skeleton_scan_circle_half_length": 0.1,
+                "skeleton_scan_circle_reach": 0.3, "skeleton_scan_circle_wider_reaches": [0.5]}
     assert main(["--checkpoint", str(checkpoint), "--out", str(circles_path),
                  *(f"--model-setting={text}" for text in settings)]) == 0
     props = {p.key: p.value for p in onnx.load(str(circles_path)).metadata_props}
     exported = json.loads(props[META["training_config"]])["model"]
     assert exported["skeleton_scan_circle"] is True and exported["skeleton_scan_circle_reach"] == 0.3
-    assert json.loads(props[META["checkpoint"]])["model_settings"] == {
-        "skeleton_scan_circle": True, "skeleton_scan_circle_half_length": 0.1, "skeleton_scan_circle_reach": 0.3}
+    assert json.loads(props[META["checkpoint"]])["model_settings"] == expected
     assert not torch.load(checkpoint, weights_only=True)["config"]["model"].get("skeleton_scan_circle", False)
-    _, model, _ = load_model(checkpoint, {"skeleton_scan_circle": True, "skeleton_scan_circle_half_length": 0.1,
-                                          "skeleton_scan_circle_reach": 0.3})
+    _, model, _ = load_model(checkpoint, expected)
     x = normalised_inputs(model.config.input_points, 2)
     plain = BranchCompleter(plain_path, threads=2).run_normalised(x)["skeleton"]
     circles = BranchCompleter(circles_path, threads=2).run_normalised(x)["skeleton"]

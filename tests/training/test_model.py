@@ -393,12 +393,30 @@ def test_onto_scan_circle_moves_centres_a_radius_off_a_half_scanned_branch_onto_
     for radius in (0.01, 0.03):
         z = torch.linspace(-0.1, 0.1, 21)
         centres = torch.stack([torch.zeros_like(z), torch.full_like(z, radius), z], -1)[None]
-        shift, fitted, valid = onto_scan_circle(centres, _half_branch_scan(radius), 0.01, 0.06, 2)
+        shift, fitted, valid = onto_scan_circle(centres, _half_branch_scan(radius), 0.01, (0.06,), 2)
         assert valid.all()
         moved = centres + shift
         assert moved[0, :, :2].norm(dim=-1).amax() < 0.05 * radius
         torch.testing.assert_close(fitted, torch.full_like(fitted, radius), rtol=0.03, atol=0.0)
         torch.testing.assert_close(moved[..., 2], centres[..., 2])  # only across the axis
+
+
+def test_onto_scan_circle_widens_only_for_the_centres_that_no_narrower_reach_fits():
+    z = torch.linspace(-0.1, 0.1, 21)
+    thick, thin = 0.08, 0.01  # a circle wider than the first reach, and one well inside it
+    scan = torch.cat([_half_branch_scan(thick), _half_branch_scan(thin) + torch.tensor([1.0, 0.0, 0.0])], 1)
+    centres = torch.cat([torch.stack([torch.zeros_like(z), torch.full_like(z, r), z], -1) + torch.tensor([x, 0, 0])
+                         for r, x in ((thick, 0.0), (thin, 1.0))])[None]
+    narrow = onto_scan_circle(centres, scan, 0.01, (0.06,), 2)
+    widened = onto_scan_circle(centres, scan, 0.01, (0.06, 0.12), 2)
+    thick_rows, thin_rows = slice(0, 21), slice(21, 42)
+    assert not narrow[2][0, thick_rows].any() and narrow[2][0, thin_rows].all()
+    assert widened[2].all()
+    torch.testing.assert_close(widened[1][0, thick_rows], torch.full((21,), thick), rtol=0.03, atol=0.0)
+    moved = centres + widened[0]
+    assert moved[0, thick_rows, :2].norm(dim=-1).amax() < 0.05 * thick
+    for narrow_out, widened_out in zip(narrow, widened):  # the thin branch keeps its narrow fit exactly
+        assert torch.equal(narrow_out[0, thin_rows], widened_out[0, thin_rows])
 
 
 def test_skeleton_scan_circle_moves_the_centres_without_a_gradient_and_gives_the_radii():
@@ -414,7 +432,7 @@ def test_skeleton_scan_circle_moves_the_centres_without_a_gradient_and_gives_the
     # Scan circles around the published centres moved them toward _cloud's axis (x = y = 0).
     assert out["skeleton"][..., :2].norm(dim=-1).mean() < published["skeleton"][..., :2].norm(dim=-1).mean()
     # Each circle's radius where one fits.
-    window = (config.skeleton_scan_circle_half_length, config.skeleton_scan_circle_reach,
+    window = (config.skeleton_scan_circle_half_length, (config.skeleton_scan_circle_reach,),
               config.skeleton_scan_circle_iterations)
     _, circle_radius, valid = onto_scan_circle(published["skeleton"].detach(), partial, *window)
     assert valid.any()
@@ -521,6 +539,9 @@ def test_config_validation_and_round_trip():
         ModelConfig.tiny(skeleton_scan_circle=True)
     with pytest.raises(ValueError, match="reach > 0 and iterations >= 1"):
         ModelConfig.tiny(skeleton_radius_head=True, skeleton_scan_circle=True, skeleton_scan_circle_iterations=0)
+    with pytest.raises(ValueError, match="wider than the last"):
+        ModelConfig.tiny(skeleton_radius_head=True, skeleton_scan_circle=True,
+                         skeleton_scan_circle_wider_reaches=(0.09, 0.09))
     with pytest.raises(ValueError, match="must be 0 or in 3..input_points"):
         ModelConfig.tiny(skeleton_radius_head=True, skeleton_radius_scan_spread=2)
     paper = ModelConfig.paper()
