@@ -59,6 +59,7 @@ __all__ = [
     "density_filter",
     "measure_branch",
     "median_traits",
+    "scan_diameter_if_thick",
     "measure_readings",
     "trunk_diameter_mm",
     "ids_from_path",
@@ -832,6 +833,32 @@ def scan_first(scan: BranchTraits, measure_completion) -> BranchTraits:
     measure_completion () -> BranchTraits is called only when the scan leaves a gap.
     """
     return scan if not scan.unmeasured() else fill_unmeasured(scan, measure_completion())
+
+
+def scan_diameter_if_thick(completion: BranchTraits, measure_scan, from_mm: float) -> BranchTraits:
+    """completion's traits, with its scan's diameter where the completion reads one of at least from_mm mm.
+
+    The scanner's noise, fixed in millimetres, makes a scan read thin shoots thick, while a
+    completion reads thick limbs thin; the completion's own reading says which a branch is
+    (docs/traits.md). measure_scan () -> BranchTraits is called only for a thick branch. The
+    geometry (junction, direction, polyline, radii) comes with the diameter, as in
+    fill_unmeasured. from_mm 0, a completion without a diameter, or a scan without one: completion
+    as it is. Inputs are not changed.
+    """
+    thick = from_mm > 0 and completion.diameter_mm is not None and completion.diameter_mm >= from_mm
+    scan = measure_scan() if thick else None
+    if scan is None or scan.diameter_mm is None:
+        return completion
+    merged = BranchTraits(
+        completion.diameter_mm, completion.crotch_angle_deg, completion.length_cm, completion.height_cm,
+        reasons=dict(completion.reasons), method=dict(completion.method), junction_m=scan.junction_m,
+        direction=scan.direction, polyline_m=scan.polyline_m, radii_m=scan.radii_m,
+        diameter_arc_m=scan.diameter_arc_m, filled_from=dict(completion.filled_from))
+    merged.diameter_mm = scan.diameter_mm
+    merged.method["diameter_mm"] = (f"from scan (completion: {completion.diameter_mm:.1f} mm, at least {from_mm:g} mm; "
+                                    "a thick branch reads closer in its scan)")
+    merged.filled_from["diameter_mm"] = "scan"
+    return merged
 
 
 def median_traits(readings, source: str = "readings") -> BranchTraits:

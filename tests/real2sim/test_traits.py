@@ -339,6 +339,36 @@ def test_fill_unmeasured_trusts_the_primary_and_fills_only_its_gaps():
 
 
 
+def test_scan_diameter_if_thick_takes_the_scans_diameter_only_where_the_completion_reads_thick():
+    from real2sim.traits import BranchTraits, scan_diameter_if_thick
+
+    line = np.array([[0.0, 0, 0], [0.1, 0, 0]])
+    scan = BranchTraits(diameter_mm=27.0, crotch_angle_deg=50.0, length_cm=40.0, height_cm=90.0,
+                        polyline_m=line, radii_m=np.array([0.0135, 0.013]), diameter_arc_m=0.03)
+    thick = BranchTraits(diameter_mm=21.0, crotch_angle_deg=60.0, length_cm=42.0, height_cm=91.0,
+                         reasons={}, method={"ghosts": "none"}, polyline_m=line * 2, radii_m=np.array([0.01, 0.01]),
+                         diameter_arc_m=0.05)
+    merged = scan_diameter_if_thick(thick, lambda: scan, 15.0)
+    # Thick by the completion's own reading: the scan's diameter, with the geometry it was read on.
+    assert merged.diameter_mm == 27.0 and merged.radii_m is scan.radii_m and merged.polyline_m is scan.polyline_m
+    assert merged.diameter_arc_m == 0.03
+    # Every other trait stays the completion's.
+    assert (merged.crotch_angle_deg, merged.length_cm, merged.height_cm) == (60.0, 42.0, 91.0)
+    assert merged.filled_from == {"diameter_mm": "scan"} and merged.method["ghosts"] == "none"
+    assert merged.row()["notes"].startswith("diameter_mm: from scan (completion: 21.0 mm, at least 15 mm")
+    assert thick.diameter_mm == 21.0 and thick.filled_from == {} and "diameter_mm" not in thick.method  # untouched
+
+    def never():
+        raise AssertionError("a thin branch's scan is not measured")
+
+    thin = BranchTraits(diameter_mm=14.9, crotch_angle_deg=60.0)
+    assert scan_diameter_if_thick(thin, never, 15.0) is thin
+    assert scan_diameter_if_thick(BranchTraits(reasons={"diameter_mm": "too sparse"}), never, 15.0).diameter_mm is None
+    assert scan_diameter_if_thick(thick, never, 0.0) is thick  # 0: never
+    assert scan_diameter_if_thick(thick, lambda: BranchTraits(reasons={"diameter_mm": "arc"}), 15.0) is thick
+    assert scan_diameter_if_thick(BranchTraits(diameter_mm=15.0), lambda: scan, 15.0).diameter_mm == 27.0
+
+
 def test_median_traits_takes_each_trait_from_the_readings_that_measure_it():
     from real2sim.traits import BranchTraits, median_traits
 
