@@ -23,7 +23,7 @@ group training's augmentation draws from; z, up, is never flipped) and mirrors t
 The model is not mirror-symmetric, so the four mirrors give four different completions of one
 scan; :meth:`BranchCompleter.complete_mirrored` returns all four, and the median of their traits
 (``real2sim.traits.median_traits``) is how the Sim2Real report and the Blender extension read a
-completion (:class:`CompletionReading`).
+completion (:class:`CompletionReading`), with the scan's own diameter for a branch the completion reads thick.
 
 On load the model is checked against what this runtime understands (:class:`ModelCompatibilityError`
 says why not): the metadata written by ``onnx_export.export`` is present, its format version is one
@@ -111,15 +111,23 @@ class BranchCompletion:
 
 @dataclass(frozen=True)
 class CompletionReading:
-    """How a completed branch is measured: the median of the traits of its first ``mirrors`` of MIRRORS (1: alone)."""
+    """How a completed branch is measured: the median of the traits of its first ``mirrors`` of MIRRORS (1: alone),
+    the diameter its scan's where that median reads at least ``scan_diameter_from_mm``."""
 
     # 4 read best of 1-4 on validation at both seeds measured: 0.86x and 0.94x the scan's diameter error
     # where it measures, against 1.07x and 1.33x for the unmirrored completion (docs/training.md, session 18).
     mirrors: int = 4
+    # Where the completion reads a diameter of at least this (mm), the branch's scan gives the diameter
+    # (real2sim.traits.scan_diameter_if_thick); 0: never. 15 read closest on validation of 15, 20 and 25,
+    # for run 49 (0.80x the scan's error, against 1.01x for the completion alone), and also closer on the
+    # unseen trees and test (docs/training.md, session 40).
+    scan_diameter_from_mm: float = 15.0
 
     def __post_init__(self) -> None:
         if not 1 <= int(self.mirrors) <= len(MIRRORS):
             raise ValueError(f"mirrors must be 1 to {len(MIRRORS)}, got {self.mirrors}")
+        if not self.scan_diameter_from_mm >= 0:
+            raise ValueError(f"scan_diameter_from_mm must be 0 (never) or more, got {self.scan_diameter_from_mm}")
 
 
 def _require(condition: bool, path, reason: str) -> None:

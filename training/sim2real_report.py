@@ -37,7 +37,7 @@ from real2sim.qsm import read_qsm
 from real2sim.reference_traits import reference_branch_traits
 from real2sim.trait_metrics import ErrorSummary, cut_score, error_summary
 from real2sim.traits import (BranchTraits, TraitOptions, diameter_from_fallback, measure_branch, median_traits,
-                             scan_first)
+                             scan_diameter_if_thick, scan_first)
 
 BUDGET_FOLDER = Path(__file__).parent / "configs" / "report"
 DEFAULT_OUT = Path("reports") / "quickstart"
@@ -282,30 +282,40 @@ def measure_row(row: Row, branches: list[TestBranch], views: int, onnx_path: Pat
     """Measure every view of every test branch for one row; traits in workers processes, CD in this one.
 
     A model row's traits are the median over its completions of reading.mirrors mirrors of each
-    partial (real2sim.traits.median_traits); its cloud and CD are the identity mirror's.
+    partial (real2sim.traits.median_traits), with the partial's diameter where that median reads at
+    least reading.scan_diameter_from_mm; its cloud and CD are the identity mirror's.
     """
     from concurrent.futures import ProcessPoolExecutor
     import multiprocessing
 
     completer = BranchCompleter(onnx_path, threads=threads) if row.cloud == "model" else None
     mirrors = MIRRORS[:reading.mirrors] if completer is not None else MIRRORS[:1]
+    thick_from_scan = completer is not None and reading.scan_diameter_from_mm > 0
     measurements = []
-    bar = progress_bar(views * len(branches) * len(mirrors), f"measure {row.name}", unit="cloud")
+    bar = progress_bar(views * len(branches) * (len(mirrors) + thick_from_scan), f"measure {row.name}", unit="cloud")
     # spawn, not fork: this process may hold torch's and onnxruntime's threads.
     pool = (ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) if workers > 1 else None)
     try:
         for view in range(views):
+            def traits_of(clouds_m: list[np.ndarray]) -> list[BranchTraits]:
+                jobs = [(cloud, b.trunk_centres_m, b.trunk_radii_m, options) for b, cloud in zip(branches, clouds_m)]
+                measured = list(pool.map(_traits_of, jobs) if pool is not None else map(_traits_of, jobs))
+                bar.update(len(branches))
+                return measured
+
             readings, clouds = [], None
             for mirror in mirrors:
                 mirrored = row_clouds(row, branches, view, completer, mirror)
                 if clouds is None:  # the unmirrored clouds: the row's cloud and CD
                     clouds = mirrored
-                jobs = [(cloud, b.trunk_centres_m, b.trunk_radii_m, options) for b, cloud in zip(branches, mirrored)]
-                readings.append(list(pool.map(_traits_of, jobs) if pool is not None else map(_traits_of, jobs)))
-                bar.update(len(branches))
+                readings.append(traits_of(mirrored))
+            of_scans = traits_of(row_clouds(BASELINE, branches, view)) if thick_from_scan else None
             for index, (branch, cloud) in enumerate(zip(branches, clouds)):
                 branch_traits = (median_traits([of_mirror[index] for of_mirror in readings], "mirrored completions")
                                  if len(readings) > 1 else readings[0][index])
+                if of_scans is not None:
+                    branch_traits = scan_diameter_if_thick(branch_traits, lambda: of_scans[index],
+                                                           reading.scan_diameter_from_mm)
                 cd = 0.0 if row.cloud == "complete" else chamfer_l1_x1000(cloud, read_points(branch.complete_path))
                 measurements.append(Measurement(row.name, branch, view, branch_traits, cd, cloud))
     finally:
@@ -462,10 +472,13 @@ def markdown_table(scores: list[RowScore]) -> str:
 
 
 def _reading_line(reading: CompletionReading) -> str:
-    if reading.mirrors == 1:
-        return "A model row measures the completion of each partial."
-    return (f"A model row's traits are, per trait, the median over the completions of the partial and of its first "
+    line = ("A model row measures the completion of each partial." if reading.mirrors == 1 else
+            f"A model row's traits are, per trait, the median over the completions of the partial and of its first "
             f"{reading.mirrors - 1} x/y mirror(s) (each mirrored back); its CD is the unmirrored completion's.")
+    if reading.scan_diameter_from_mm > 0:
+        line += (f" Where the completion reads a diameter of {reading.scan_diameter_from_mm:g} mm or more, the "
+                 "partial's own diameter is used.")
+    return line
 
 
 def report_markdown(config: ReportConfig, scores: list[RowScore], branches: list[TestBranch], figures: dict[str, str],

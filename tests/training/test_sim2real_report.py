@@ -114,6 +114,10 @@ def test_bad_budget_files_and_datasets_are_refused(tmp_path, capsys):
     bad.write_text("[completion]\nmirrors = 5\n")
     with pytest.raises(ReportConfigError, match=r"bad\.toml: \[completion\]: mirrors must be 1 to 4, got 5"):
         load_report_config(bad)
+    bad.write_text("[completion]\nscan_diameter_from_mm = -15.0\n")
+    with pytest.raises(ReportConfigError, match=r"bad\.toml: \[completion\]: scan_diameter_from_mm must be 0 "
+                                                 r"\(never\) or more, got -15\.0"):
+        load_report_config(bad)
     assert main(["--budget", "nonesuch"]) == 1
     assert "no such report budget" in capsys.readouterr().err
     assert main(["--budget", "tiny", "--fb-data", str(tmp_path)]) == 1
@@ -174,11 +178,17 @@ def test_a_model_rows_traits_are_the_median_over_its_mirrored_completions(report
         readings = [measure_branch(c.dense, trunk_axis_m=branch.trunk_centres_m, trunk_radii_m=branch.trunk_radii_m,
                                    junction_m=np.zeros(3), options=config.traits)
                     for c in completer.complete_mirrored(partial)]
+        of_scan = measure_branch(partial, trunk_axis_m=branch.trunk_centres_m, trunk_radii_m=branch.trunk_radii_m,
+                                 junction_m=np.zeros(3), options=config.traits).diameter_mm
         reported = table[(branch.tree_id, str(branch.branch_id), "0")]
         for trait in ("diameter_mm", "crotch_angle_deg"):
             values = [getattr(r, trait) for r in readings if getattr(r, trait) is not None]
-            if values:  # branches.csv keeps 4 decimals
-                assert float(reported[trait]) == pytest.approx(float(np.median(values)), abs=1e-3)
+            expected = float(np.median(values)) if values else None
+            if (trait == "diameter_mm" and expected is not None and of_scan is not None
+                    and expected >= config.completion.scan_diameter_from_mm):
+                expected = of_scan  # read thick: the scan's diameter
+            if expected is not None:  # branches.csv keeps 4 decimals
+                assert float(reported[trait]) == pytest.approx(expected, abs=1e-3)
             else:
                 assert reported[trait] == ""
             spread.append(np.ptp(values) if values else 0.0)
@@ -186,3 +196,27 @@ def test_a_model_rows_traits_are_the_median_over_its_mirrored_completions(report
         cd = chamfer_l1_x1000(completer.complete(partial).dense, read_points(branch.complete_path))
         assert float(reported["cd_l1_x1000"]) == pytest.approx(cd, abs=1e-3)
     assert max(spread) > 0  # the mirrors do read differently: the median is not one of them repeated
+
+
+def test_a_model_row_reads_the_scans_diameter_only_where_its_completion_reads_thick(report):
+    from onnx_export.runtime import CompletionReading
+    from training.sim2real_report import BASELINE, MODEL_ROWS, measure_row, test_branches
+
+    config = load_report_config("tiny")
+    row = MODEL_ROWS[-1]
+    model = report / "models" / row.slug / "model.onnx"
+    branches = test_branches(report / "data" / "fb", config.traits)[:6]
+    scan = measure_row(BASELINE, branches, 1, None, config.traits, threads=1)
+
+    def diameters(from_mm: float) -> list:
+        reading = CompletionReading(mirrors=1, scan_diameter_from_mm=from_mm)
+        return [m.traits.diameter_mm for m in measure_row(row, branches, 1, model, config.traits, 1, reading=reading)]
+
+    own, everywhere = diameters(0.0), diameters(1e-6)
+    for of_scan, completed, gated in zip((m.traits.diameter_mm for m in scan), own, everywhere):
+        # Every branch is thick at 1e-6 mm: the scan's diameter wherever both read one, else the completion's.
+        assert gated == (of_scan if of_scan is not None and completed is not None else completed)
+    assert sum(a != b for a, b in zip(own, everywhere)) >= 2  # the two readings do differ
+    middle = float(np.median([d for d in own if d is not None]))
+    between = diameters(middle)
+    assert [g if c is not None and c >= middle else c for c, g in zip(own, everywhere)] == between
