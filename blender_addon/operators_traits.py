@@ -59,10 +59,12 @@ def mirrored_completions(obj: bpy.types.Object) -> list[np.ndarray]:
 
 
 def measure_object(obj: bpy.types.Object, scene: bpy.types.Scene, options, scan_first: bool,
-                   predicted_skeleton: bool):
+                   predicted_skeleton: bool, scan_diameter_from_mm: float):
     """BranchTraits of a branch cloud; scan first: a completion's scan, the completion filling what the scan cannot;
     predicted_skeleton: a completed cloud measured along its skeleton curve. A completed cloud without
-    predicted_skeleton is read as the median over its mirrors' completions (real2sim.traits.median_traits)."""
+    predicted_skeleton is read as the median over its mirrors' completions (real2sim.traits.median_traits).
+    Without scan first, a completed cloud read at scan_diameter_from_mm or thicker (0: never) takes its scan's
+    diameter (real2sim.traits.scan_diameter_if_thick)."""
     from real2sim import traits
 
     def measure(cloud: bpy.types.Object):
@@ -71,8 +73,12 @@ def measure_object(obj: bpy.types.Object, scene: bpy.types.Scene, options, scan_
         return traits.measure_readings([inputs.pop("points_m"), *mirrored], "mirrored completions", **inputs,
                                        options=options)
 
-    scan = scan_of(obj) if scan_first else None
-    return measure(obj) if scan is None else traits.scan_first(measure(scan), lambda: measure(obj))
+    scan = scan_of(obj)
+    if scan is None:
+        return measure(obj)
+    if scan_first:
+        return traits.scan_first(measure(scan), lambda: measure(obj))
+    return traits.scan_diameter_if_thick(measure(obj), lambda: measure(scan), scan_diameter_from_mm)
 
 
 def row_ids(obj: bpy.types.Object) -> tuple[str, str]:
@@ -99,17 +105,20 @@ class REAL2SIM_OT_compute_traits(SteppedOperator, bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     def steps(self, context):
+        from onnx_export.runtime import CompletionReading
         from real2sim.traits import TraitOptions
 
         settings, scene = settings_of(context), context.scene
         clouds = selected_clouds(context)
         try:
             options = config_from(settings, TraitOptions, "traits_")
+            reading = config_from(settings, CompletionReading, "completion_")
         except ValueError as error:
             raise JobError(f"trait options: {error}") from None
         settings.trait_rows.clear()
         for index, obj in enumerate(clouds):
-            traits = measure_object(obj, scene, options, settings.traits_scan_first, settings.traits_predicted_skeleton)
+            traits = measure_object(obj, scene, options, settings.traits_scan_first, settings.traits_predicted_skeleton,
+                                    reading.scan_diameter_from_mm)
             row = settings.trait_rows.add()
             row.tree_id, row.branch_id = row_ids(obj)
             row.object_name = obj.name

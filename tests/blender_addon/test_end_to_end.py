@@ -242,13 +242,32 @@ def test_scan_first_measures_the_scan_and_takes_from_the_completion_only_its_gap
         assert rows[gappy.name].measured.split(",") == [n for n in TRAITS if getattr(own, n) is not None]
         for name in rows[gappy.name].measured.split(","):
             assert getattr(rows[gappy.name], name) == pytest.approx(getattr(own, name), rel=1e-6)
-        # Off, or with the scan deleted: the completion's own traits.
+        # Off: the completion's own traits, its diameter the scan's where it reads one of Scan diameter from (mm)
+        # or more (0: never). A tiny model's completions read no diameter, so the completion is a stand-in: the
+        # other branch's scan with its labels, made from the whole branch's scan.
         settings.traits_scan_first = False
-        select([whole])
-        assert bpy.ops.real2sim.compute_traits() == {"FINISHED"}
-        own_whole = measure_branch(**branch_inputs(whole, scene, predicted_skeleton=True), options=TraitOptions()).row()
-        assert settings.trait_rows[0].notes == own_whole["notes"]
+        settings.traits_predicted_skeleton = False
+        other = bpy.data.objects[gappy.name.removesuffix("_completed")]
+        stand_in = point_cloud_object("stand_in_completed", points_world(other), scene.collection)
+        for key in ("real2sim_tree_id", "real2sim_tree_object", "real2sim_branch_id", "real2sim_junction_m"):
+            stand_in[key] = other[key]
+        stand_in["real2sim_source_object"] = scan.name
+        own_stand_in = measure_branch(**branch_inputs(other, scene), options=TraitOptions())
+        assert own_stand_in.diameter_mm is not None and own_stand_in.diameter_mm != scan_traits.diameter_mm
+        select([stand_in])
+        for from_mm, diameter in ((0.0, own_stand_in.diameter_mm), (1e-6, scan_traits.diameter_mm),
+                                  (own_stand_in.diameter_mm + 1.0, own_stand_in.diameter_mm)):
+            settings.completion_scan_diameter_from_mm = from_mm
+            assert bpy.ops.real2sim.compute_traits() == {"FINISHED"}
+            row = settings.trait_rows[0]
+            assert row.diameter_mm == pytest.approx(diameter, rel=1e-6)
+            for name in row.measured.split(",")[1:]:  # the other traits stay the completion's
+                assert getattr(row, name) == pytest.approx(getattr(own_stand_in, name), rel=1e-6)
+            assert ("diameter_mm: from scan (completion:" in row.notes) == (diameter != own_stand_in.diameter_mm)
+        bpy.data.objects.remove(stand_in)
+        # With the scan deleted: the completion's own traits.
         settings.traits_scan_first = True
+        settings.traits_predicted_skeleton = True
         bpy.data.objects.remove(sparse)
         select([gappy])
         assert bpy.ops.real2sim.compute_traits() == {"FINISHED"}
@@ -257,6 +276,7 @@ def test_scan_first_measures_the_scan_and_takes_from_the_completion_only_its_gap
         gappy["real2sim_source_object"] = gappy.name.removesuffix("_completed")
         settings.property_unset("traits_scan_first")
         settings.property_unset("traits_predicted_skeleton")
+        settings.property_unset("completion_scan_diameter_from_mm")
         if "sparse_scan" in bpy.data.objects:
             bpy.data.objects.remove(bpy.data.objects["sparse_scan"])
 
