@@ -295,14 +295,15 @@ def measure_row(row: Row, branches: list[TestBranch], views: int, onnx_path: Pat
     bar = progress_bar(views * len(branches) * (len(mirrors) + thick_from_scan), f"measure {row.name}", unit="cloud")
     # spawn, not fork: this process may hold torch's and onnxruntime's threads.
     pool = (ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) if workers > 1 else None)
+
+    def traits_of(clouds_m: list[np.ndarray]) -> list[BranchTraits]:
+        jobs = [(cloud, b.trunk_centres_m, b.trunk_radii_m, options) for b, cloud in zip(branches, clouds_m)]
+        measured = list(pool.map(_traits_of, jobs) if pool is not None else map(_traits_of, jobs))
+        bar.update(len(branches))
+        return measured
+
     try:
         for view in range(views):
-            def traits_of(clouds_m: list[np.ndarray]) -> list[BranchTraits]:
-                jobs = [(cloud, b.trunk_centres_m, b.trunk_radii_m, options) for b, cloud in zip(branches, clouds_m)]
-                measured = list(pool.map(_traits_of, jobs) if pool is not None else map(_traits_of, jobs))
-                bar.update(len(branches))
-                return measured
-
             readings, clouds = [], None
             for mirror in mirrors:
                 mirrored = row_clouds(row, branches, view, completer, mirror)

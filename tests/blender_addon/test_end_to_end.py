@@ -244,7 +244,7 @@ def test_scan_first_measures_the_scan_and_takes_from_the_completion_only_its_gap
             assert getattr(rows[gappy.name], name) == pytest.approx(getattr(own, name), rel=1e-6)
         # Off: the completion's own traits, its diameter the scan's where it reads one of Scan diameter from (mm)
         # or more (0: never). A tiny model's completions read no diameter, so the completion is a stand-in: the
-        # other branch's scan with its labels, made from the whole branch's scan.
+        # other branch's scan with its labels, whose source is the whole branch's scan.
         settings.traits_scan_first = False
         settings.traits_predicted_skeleton = False
         other = bpy.data.objects[gappy.name.removesuffix("_completed")]
