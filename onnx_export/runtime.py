@@ -120,7 +120,7 @@ class CompletionReading:
     # Where the completion reads a diameter of at least this (mm), the branch's scan gives the diameter
     # (real2sim.traits.scan_diameter_if_thick); 0: never. 15 read closest on validation of 15, 20 and 25,
     # for run 49 (0.80x the scan's error, against 1.01x for the completion alone), and also closer on the
-    # unseen trees and test (docs/training.md, session 40).
+    # unseen trees and test; at a second seed 0.84x (0.90x alone) (docs/training.md, session 40).
     scan_diameter_from_mm: float = 15.0
 
     def __post_init__(self) -> None:
