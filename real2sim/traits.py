@@ -37,7 +37,7 @@ import json
 import math
 import re
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -849,16 +849,12 @@ def scan_diameter_if_thick(completion: BranchTraits, measure_scan, from_mm: floa
     scan = measure_scan() if thick else None
     if scan is None or scan.diameter_mm is None:
         return completion
-    merged = BranchTraits(
-        completion.diameter_mm, completion.crotch_angle_deg, completion.length_cm, completion.height_cm,
-        reasons=dict(completion.reasons), method=dict(completion.method), junction_m=scan.junction_m,
-        direction=scan.direction, polyline_m=scan.polyline_m, radii_m=scan.radii_m,
-        diameter_arc_m=scan.diameter_arc_m, filled_from=dict(completion.filled_from))
-    merged.diameter_mm = scan.diameter_mm
-    merged.method["diameter_mm"] = (f"from scan (completion: {completion.diameter_mm:.1f} mm, at least {from_mm:g} mm; "
-                                    "a thick branch reads closer in its scan)")
-    merged.filled_from["diameter_mm"] = "scan"
-    return merged
+    method = {**completion.method, "diameter_mm": f"from scan (completion: {completion.diameter_mm:.1f} mm, at least "
+                                                  f"{from_mm:g} mm; a thick branch reads closer in its scan)"}
+    return replace(completion, diameter_mm=scan.diameter_mm, reasons=dict(completion.reasons), method=method,
+                   junction_m=scan.junction_m, direction=scan.direction, polyline_m=scan.polyline_m,
+                   radii_m=scan.radii_m, diameter_arc_m=scan.diameter_arc_m,
+                   filled_from={**completion.filled_from, "diameter_mm": "scan"})
 
 
 def median_traits(readings, source: str = "readings") -> BranchTraits:

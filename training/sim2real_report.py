@@ -277,13 +277,14 @@ def _traits_of(job: tuple) -> BranchTraits:
 
 
 def measure_row(row: Row, branches: list[TestBranch], views: int, onnx_path: Path | None, options: TraitOptions,
-                threads: int, workers: int = 1,
-                reading: CompletionReading = CompletionReading()) -> list[Measurement]:
+                threads: int, workers: int = 1, reading: CompletionReading = CompletionReading(),
+                scan: list[Measurement] | None = None) -> list[Measurement]:
     """Measure every view of every test branch for one row; traits in workers processes, CD in this one.
 
     A model row's traits are the median over its completions of reading.mirrors mirrors of each
     partial (real2sim.traits.median_traits), with the partial's diameter where that median reads at
-    least reading.scan_diameter_from_mm; its cloud and CD are the identity mirror's.
+    least reading.scan_diameter_from_mm: from scan (BASELINE's measurements of the same views) when
+    given, else the partials are measured here. Its cloud and CD are the identity mirror's.
     """
     from concurrent.futures import ProcessPoolExecutor
     import multiprocessing
@@ -291,8 +292,10 @@ def measure_row(row: Row, branches: list[TestBranch], views: int, onnx_path: Pat
     completer = BranchCompleter(onnx_path, threads=threads) if row.cloud == "model" else None
     mirrors = MIRRORS[:reading.mirrors] if completer is not None else MIRRORS[:1]
     thick_from_scan = completer is not None and reading.scan_diameter_from_mm > 0
+    scan_by_view = None if scan is None else {(m.branch.sample_id, m.view): m.traits for m in scan}
     measurements = []
-    bar = progress_bar(views * len(branches) * (len(mirrors) + thick_from_scan), f"measure {row.name}", unit="cloud")
+    bar = progress_bar(views * len(branches) * (len(mirrors) + (thick_from_scan and scan is None)),
+                       f"measure {row.name}", unit="cloud")
     # spawn, not fork: this process may hold torch's and onnxruntime's threads.
     pool = (ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) if workers > 1 else None)
 
@@ -310,7 +313,9 @@ def measure_row(row: Row, branches: list[TestBranch], views: int, onnx_path: Pat
                 if clouds is None:  # the unmirrored clouds: the row's cloud and CD
                     clouds = mirrored
                 readings.append(traits_of(mirrored))
-            of_scans = traits_of(row_clouds(BASELINE, branches, view)) if thick_from_scan else None
+            of_scans = (None if not thick_from_scan else
+                        traits_of(row_clouds(BASELINE, branches, view)) if scan_by_view is None else
+                        [scan_by_view[(b.sample_id, view)] for b in branches])
             for index, (branch, cloud) in enumerate(zip(branches, clouds)):
                 branch_traits = (median_traits([of_mirror[index] for of_mirror in readings], "mirrored completions")
                                  if len(readings) > 1 else readings[0][index])
@@ -344,13 +349,17 @@ def scan_first_measurements(row: Row, scan: list[Measurement], completed: list[M
 
 def measure_rows(rows, branches: list[TestBranch], views: int, onnx_paths: dict, options: TraitOptions, threads: int,
                  workers: int = 1, reading: CompletionReading = CompletionReading()) -> dict[str, list[Measurement]]:
-    """Each row's measurements by name, in order; scan-first rows are derived from BASELINE and their model row."""
+    """Each row's measurements by name, in order; scan-first rows are derived from BASELINE and their model row.
+
+    A model row after BASELINE takes the diameters its reading asks of the scan from BASELINE's measurements.
+    """
     measurements = {}
     for row in rows:
         measurements[row.name] = (
             scan_first_measurements(row, measurements[BASELINE.name], measurements[row.completes])
             if row.cloud == "scan-first" else
-            measure_row(row, branches, views, onnx_paths.get(row.name), options, threads, workers, reading))
+            measure_row(row, branches, views, onnx_paths.get(row.name), options, threads, workers, reading,
+                        measurements.get(BASELINE.name)))
     return measurements
 
 

@@ -208,11 +208,13 @@ def test_a_model_row_reads_the_scans_diameter_only_where_its_completion_reads_th
     branches = test_branches(report / "data" / "fb", config.traits)[:6]
     scan = measure_row(BASELINE, branches, 1, None, config.traits, threads=1)
 
-    def diameters(from_mm: float) -> list:
+    def diameters(from_mm: float, of_scan=None) -> list:
         reading = CompletionReading(mirrors=1, scan_diameter_from_mm=from_mm)
-        return [m.traits.diameter_mm for m in measure_row(row, branches, 1, model, config.traits, 1, reading=reading)]
+        return [m.traits.diameter_mm
+                for m in measure_row(row, branches, 1, model, config.traits, 1, reading=reading, scan=of_scan)]
 
     own, everywhere = diameters(0.0), diameters(1e-6)
+    assert diameters(1e-6, scan) == everywhere  # the scan's measurements reused: the same reading
     for of_scan, completed, gated in zip((m.traits.diameter_mm for m in scan), own, everywhere):
         # Every branch is thick at 1e-6 mm: the scan's diameter wherever both read one, else the completion's.
         assert gated == (of_scan if of_scan is not None and completed is not None else completed)
