@@ -60,6 +60,9 @@ __all__ = [
     "measure_branch",
     "median_traits",
     "scan_diameter_if_thick",
+    "skeleton_diameter_mm",
+    "with_skeleton_diameter",
+    "trunk_axis_of",
     "measure_readings",
     "trunk_diameter_mm",
     "ids_from_path",
@@ -586,7 +589,9 @@ def _cannot(traits: BranchTraits, reason: str, names=TRAITS) -> BranchTraits:
     return traits
 
 
-def _as_trunk(trunk_points, trunk_axis, trunk_radii, options) -> TrunkAxis | None:
+def trunk_axis_of(trunk_points, trunk_axis, trunk_radii, options: TraitOptions = TraitOptions()) -> TrunkAxis | None:
+    """measure_branch's trunk from its trunk arguments: the axis (a TrunkAxis, or centres with radii), else the
+    trunk cloud's fitted axis, else None."""
     if trunk_axis is not None:
         return trunk_axis if isinstance(trunk_axis, TrunkAxis) else trunk_axis_from_centres(trunk_axis, trunk_radii)
     if trunk_points is not None:
@@ -611,7 +616,7 @@ def measure_branch(points_m: np.ndarray, skeleton_centres_m: np.ndarray | None =
     if not finite.all():
         traits.method["input"] = f"dropped {int((~finite).sum())} non-finite points"
         pts = pts[finite]
-    trunk = _as_trunk(trunk_points_m, trunk_axis_m, trunk_radii_m, options)
+    trunk = trunk_axis_of(trunk_points_m, trunk_axis_m, trunk_radii_m, options)
     if trunk is not None and len(trunk.centres_m) == 0:
         traits.method["trunk"] = "trunk given but no trunk centre could be fitted"
         trunk = None
@@ -828,11 +833,25 @@ def fill_unmeasured(primary: BranchTraits, fallback: BranchTraits, primary_name:
 
 
 def scan_first(scan: BranchTraits, measure_completion) -> BranchTraits:
-    """The scan's traits if it measures all four, else fill_unmeasured(scan, measure_completion()).
+    """The scan's traits if it measures all four, else fill_unmeasured(scan, measure_completion()); either way
+    the completion's diameter where it came from its model's skeleton (with_skeleton_diameter), which reads
+    closer than a scan (docs/traits.md).
 
-    measure_completion () -> BranchTraits is called only when the scan leaves a gap.
+    measure_completion () -> BranchTraits is called once.
     """
-    return scan if not scan.unmeasured() else fill_unmeasured(scan, measure_completion())
+    completion = measure_completion()
+    merged = scan if not scan.unmeasured() else fill_unmeasured(scan, completion)
+    if completion.filled_from.get("diameter_mm") != "skeleton":
+        return merged
+    return _with_diameter(merged, completion.diameter_mm, f"from completion: {completion.method['diameter_mm']}",
+                          "skeleton")
+
+
+def _with_diameter(traits: BranchTraits, diameter_mm: float, method: str, source: str, **geometry) -> BranchTraits:
+    """A copy of traits with another reading's diameter: its method, its source in filled_from, and any geometry."""
+    reasons = {name: reason for name, reason in traits.reasons.items() if name != "diameter_mm"}
+    return replace(traits, diameter_mm=diameter_mm, reasons=reasons, method={**traits.method, "diameter_mm": method},
+                   filled_from={**traits.filled_from, "diameter_mm": source}, **geometry)
 
 
 def scan_diameter_if_thick(completion: BranchTraits, measure_scan, from_mm: float) -> BranchTraits:
@@ -842,19 +861,55 @@ def scan_diameter_if_thick(completion: BranchTraits, measure_scan, from_mm: floa
     completion reads thick limbs thin; the completion's own reading says which a branch is
     (docs/traits.md). measure_scan () -> BranchTraits is called only for a thick branch. The
     geometry (junction, direction, polyline, radii) comes with the diameter, as in
-    fill_unmeasured. from_mm 0, a completion without a diameter, or a scan without one: completion
-    as it is. Inputs are not changed.
+    fill_unmeasured. from_mm 0, a completion without a diameter, one whose diameter came from its
+    model's skeleton (with_skeleton_diameter: that reading has no thin bias to mend), or a scan
+    without one: completion as it is. Inputs are not changed.
     """
-    thick = from_mm > 0 and completion.diameter_mm is not None and completion.diameter_mm >= from_mm
+    thick = (from_mm > 0 and completion.diameter_mm is not None and completion.diameter_mm >= from_mm
+             and completion.filled_from.get("diameter_mm") != "skeleton")
     scan = measure_scan() if thick else None
     if scan is None or scan.diameter_mm is None:
         return completion
-    method = {**completion.method, "diameter_mm": f"from scan (completion: {completion.diameter_mm:.1f} mm, at least "
-                                                  f"{from_mm:g} mm; a thick branch reads closer in its scan)"}
-    return replace(completion, diameter_mm=scan.diameter_mm, reasons=dict(completion.reasons), method=method,
-                   junction_m=scan.junction_m, direction=scan.direction, polyline_m=scan.polyline_m,
-                   radii_m=scan.radii_m, diameter_arc_m=scan.diameter_arc_m,
-                   filled_from={**completion.filled_from, "diameter_mm": "scan"})
+    method = (f"from scan (completion: {completion.diameter_mm:.1f} mm, at least {from_mm:g} mm; a thick branch "
+              f"reads closer in its scan)")
+    return _with_diameter(completion, scan.diameter_mm, method, "scan", junction_m=scan.junction_m,
+                          direction=scan.direction, polyline_m=scan.polyline_m, radii_m=scan.radii_m,
+                          diameter_arc_m=scan.diameter_arc_m)
+
+
+def skeleton_diameter_mm(centres_m: np.ndarray, radii_m: np.ndarray, trunk: TrunkAxis | None,
+                         window_m: tuple[float, float]) -> float | None:
+    """2 x the median radius (mm) of the skeleton centres (S, 3) with radii (S,) metres lying window_m beyond the trunk.
+
+    A centre's place is its distance from the trunk's axis less the trunk's radius there, so the
+    window starts where the branch leaves the trunk's surface, where the true diameter is defined
+    (real2sim.reference_traits). The centres' order does not matter. None without a trunk with radii,
+    or when no centre with a positive radius lies in the window.
+    """
+    if trunk is None or len(trunk.centres_m) == 0:
+        return None
+    centres = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
+    radii = np.asarray(radii_m, dtype=np.float64).reshape(-1)
+    trunk_radii = _trunk_radius_at(trunk, centres)
+    if trunk_radii is None:
+        return None
+    beyond_surface = _trunk_distance(trunk, centres) - trunk_radii
+    inside = (beyond_surface >= window_m[0]) & (beyond_surface <= window_m[1]) & np.isfinite(radii) & (radii > 0)
+    return 2000.0 * float(np.median(radii[inside])) if inside.any() else None
+
+
+def with_skeleton_diameter(traits: BranchTraits, skeleton_diameters_mm, source: str = "skeletons") -> BranchTraits:
+    """traits with the median of the skeleton_diameters_mm (skeleton_diameter_mm's, None where it reads none) as
+    its diameter; traits as it is where every one is None. Inputs are not changed.
+
+    One diameter per completion of the branch (e.g. one per mirror). The geometry stays the
+    cloud's: the skeleton gives the number, the cloud where it was read.
+    """
+    diameters = [d for d in skeleton_diameters_mm if d is not None]
+    if not diameters:
+        return traits
+    return _with_diameter(traits, float(np.median(diameters)), f"2 x the median skeleton radius where the branch "
+                          f"leaves the trunk, median of {len(diameters)} {source}", "skeleton")
 
 
 def median_traits(readings, source: str = "readings") -> BranchTraits:

@@ -369,6 +369,86 @@ def test_scan_diameter_if_thick_takes_the_scans_diameter_only_where_the_completi
     assert scan_diameter_if_thick(BranchTraits(diameter_mm=15.0), lambda: scan, 15.0).diameter_mm == 27.0
 
 
+def _leaning_branch_off_a_tapered_trunk():
+    """A vertical trunk (radius 60 mm at z 0 to 40 mm at z 2 m) and, from its axis at z 1 m, 60 skeleton centres
+    rising at 45 degrees to 0.3 m out, radius 12 mm tapering to 4 mm, in shuffled order."""
+    trunk_centres = np.column_stack([np.zeros(21), np.zeros(21), np.linspace(0.0, 2.0, 21)])
+    trunk_radii = np.linspace(0.06, 0.04, 21)
+    out = np.linspace(0.0, 0.3, 60)
+    centres = np.column_stack([out * np.cos(0.4), out * np.sin(0.4), 1.0 + out])
+    radii = np.linspace(0.012, 0.004, 60)
+    order = np.random.default_rng(7).permutation(60)
+    return centres[order], radii[order], trunk_centres, trunk_radii
+
+
+def test_skeleton_diameter_mm_is_twice_the_median_radius_of_the_centres_in_the_window_beyond_the_trunk():
+    from real2sim.traits import skeleton_diameter_mm, trunk_axis_from_centres
+
+    centres, radii, trunk_centres, trunk_radii = _leaning_branch_off_a_tapered_trunk()
+    trunk = trunk_axis_from_centres(trunk_centres, trunk_radii)
+    # Brute force: the trunk is the z axis, so a centre's distance from it is its xy norm, and the
+    # trunk's radius at a centre's height is linear in z.
+    beyond = np.linalg.norm(centres[:, :2], axis=1) - np.interp(centres[:, 2], trunk_centres[:, 2], trunk_radii)
+    for window in ((0.01, 0.11), (0.02, 0.07), (0.0, 0.5)):
+        inside = (beyond >= window[0]) & (beyond <= window[1])
+        assert 3 <= inside.sum() < 60 or window == (0.0, 0.5)
+        expected = 2000.0 * np.median(radii[inside])
+        assert skeleton_diameter_mm(centres, radii, trunk, window) == pytest.approx(expected, rel=1e-9)
+    # The trunk's surface, not its axis, starts the window: the whole trunk radius (about 50 mm) is passed first.
+    assert skeleton_diameter_mm(centres, radii, trunk, (0.01, 0.11)) < 2000.0 * np.median(radii[beyond <= 0.11])
+    # Order does not matter, and a centre without a radius does not count.
+    order = np.argsort(beyond)
+    assert skeleton_diameter_mm(centres[order], radii[order], trunk, (0.01, 0.11)) == pytest.approx(
+        skeleton_diameter_mm(centres, radii, trunk, (0.01, 0.11)))
+    zeroed = np.where(beyond < 0.05, 0.0, radii)
+    assert skeleton_diameter_mm(centres, zeroed, trunk, (0.01, 0.11)) == pytest.approx(
+        2000.0 * np.median(radii[(beyond >= 0.05) & (beyond <= 0.11)]))
+    # Nothing to read: no centre in the window, no trunk radii, no trunk.
+    assert skeleton_diameter_mm(centres, radii, trunk, (1.0, 2.0)) is None
+    assert skeleton_diameter_mm(centres, radii, trunk_axis_from_centres(trunk_centres), (0.01, 0.11)) is None
+    assert skeleton_diameter_mm(centres, radii, None, (0.01, 0.11)) is None
+
+
+def test_with_skeleton_diameter_takes_the_median_skeleton_diameter_over_the_scan_rule_and_scan_first():
+    from real2sim.traits import BranchTraits, scan_diameter_if_thick, scan_first, with_skeleton_diameter
+
+    line = np.array([[0.0, 0, 0], [0.1, 0, 0]])
+    cloud = BranchTraits(diameter_mm=11.0, crotch_angle_deg=60.0, length_cm=42.0, height_cm=91.0,
+                         method={"ghosts": "none"}, polyline_m=line, radii_m=np.array([0.0055, 0.005]))
+    read = with_skeleton_diameter(cloud, [24.0, None, 20.0, 30.0], "mirrored completions")
+    assert read.diameter_mm == 24.0  # the median of the three that read one
+    assert (read.crotch_angle_deg, read.length_cm, read.height_cm) == (60.0, 42.0, 91.0)
+    assert read.polyline_m is cloud.polyline_m and read.method["ghosts"] == "none"  # the cloud's geometry and notes
+    assert read.filled_from == {"diameter_mm": "skeleton"}
+    assert read.row()["notes"].startswith("diameter_mm: 2 x the median skeleton radius")
+    assert "median of 3 mirrored completions" in read.method["diameter_mm"]
+    assert cloud.diameter_mm == 11.0 and cloud.filled_from == {}  # untouched
+    assert with_skeleton_diameter(cloud, [None, None]) is cloud and with_skeleton_diameter(cloud, []) is cloud
+    unread = BranchTraits(reasons={"diameter_mm": "too sparse", "length_cm": "no tip"})
+    filled = with_skeleton_diameter(unread, [18.0])
+    assert filled.diameter_mm == 18.0 and filled.reasons == {"length_cm": "no tip"}
+
+    def never():
+        raise AssertionError("a skeleton's diameter does not ask the scan")
+
+    # A thick skeleton diameter keeps its reading: the scan rule mends the cloud's thin reading only.
+    assert scan_diameter_if_thick(read, never, 15.0) is read
+    # Scan first takes it over the scan's own diameter, and the rest from the scan (the completion only for gaps).
+    scan = BranchTraits(diameter_mm=27.0, crotch_angle_deg=50.0, length_cm=40.0, height_cm=90.0, polyline_m=line * 3)
+    first = scan_first(scan, lambda: read)
+    assert first.diameter_mm == 24.0 and first.filled_from == {"diameter_mm": "skeleton"}
+    assert (first.crotch_angle_deg, first.length_cm, first.height_cm) == (50.0, 40.0, 90.0)
+    assert first.polyline_m is scan.polyline_m and scan.diameter_mm == 27.0
+    assert first.row()["notes"].startswith("diameter_mm: from completion: 2 x the median skeleton radius")
+    gappy = BranchTraits(diameter_mm=None, crotch_angle_deg=50.0, reasons={"diameter_mm": "arc too short",
+                                                                           "length_cm": "no tip", "height_cm": "no"})
+    filled = scan_first(gappy, lambda: read)
+    assert (filled.diameter_mm, filled.crotch_angle_deg, filled.length_cm) == (24.0, 50.0, 42.0)
+    assert filled.filled_from == {"diameter_mm": "skeleton", "length_cm": "completion", "height_cm": "completion"}
+    assert "diameter_mm" not in filled.reasons
+    assert scan_first(scan, lambda: cloud) is scan  # a cloud's diameter: the scan's stands
+
+
 def test_median_traits_takes_each_trait_from_the_readings_that_measure_it():
     from real2sim.traits import BranchTraits, median_traits
 
