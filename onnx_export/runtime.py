@@ -111,23 +111,39 @@ class BranchCompletion:
 
 @dataclass(frozen=True)
 class CompletionReading:
-    """How a completed branch is measured: the median of the traits of its first ``mirrors`` of MIRRORS (1: alone),
-    the diameter its scan's where that median reads at least ``scan_diameter_from_mm``."""
+    """How a completed branch is measured: the median of the traits of its first ``mirrors`` of MIRRORS (1: alone);
+    the diameter from the model's skeleton (``diameter_from_skeleton``), else its scan's where that median reads
+    at least ``scan_diameter_from_mm``."""
 
     # 4 read best of 1-4 on validation at both seeds measured: 0.86x and 0.94x the scan's diameter error
     # where it measures, against 1.07x and 1.33x for the unmirrored completion (docs/training.md, session 18).
     mirrors: int = 4
-    # Where the completion reads a diameter of at least this (mm), the branch's scan gives the diameter
-    # (real2sim.traits.scan_diameter_if_thick); 0: never. 15 read closest on validation of 15, 20 and 25,
-    # for run 49 (0.80x the scan's error, against 1.01x for the completion alone), and also closer on the
-    # unseen trees and test; at a second seed 0.84x (0.90x alone) (docs/training.md, session 40).
+    # Where the completed cloud reads a diameter of at least this (mm), the branch's scan gives the diameter
+    # (real2sim.traits.scan_diameter_if_thick; not where the skeleton gives it); 0: never. 15 read closest
+    # on validation of 15, 20 and 25, for run 49 (0.80x the scan's error, against 1.01x for the completion
+    # alone), and also closer on the unseen trees and test; at a second seed 0.84x (0.90x alone)
+    # (docs/training.md, session 40).
     scan_diameter_from_mm: float = 15.0
+    # The diameter: 2 x the median radius of the model's skeleton centres that lie skeleton_diameter_window_m
+    # beyond the trunk's surface (real2sim.traits.skeleton_diameter_mm), the median over the mirrors, for a
+    # model whose radii are the scan's circles (BranchCompleter.skeleton_radii_from_scan; a radius head's read
+    # 3-5 mm off, session 17); the completed cloud's where the model has no such skeleton, the trunk is not
+    # known or no centre lies there. It read 0.52x and 0.66x the scan's error on validation at two seeds
+    # (0.80x and 0.84x for the scan's diameter from 15 mm), and closer than the scan on the unseen trees and
+    # test too; the window was chosen on validation (docs/training.md, session 41).
+    diameter_from_skeleton: bool = True
+    skeleton_diameter_window_m: tuple[float, float] = (0.01, 0.11)
 
     def __post_init__(self) -> None:
         if not 1 <= int(self.mirrors) <= len(MIRRORS):
             raise ValueError(f"mirrors must be 1 to {len(MIRRORS)}, got {self.mirrors}")
         if not self.scan_diameter_from_mm >= 0:
             raise ValueError(f"scan_diameter_from_mm must be 0 (never) or more, got {self.scan_diameter_from_mm}")
+        window = tuple(self.skeleton_diameter_window_m)
+        if len(window) != 2 or not 0 <= window[0] < window[1]:
+            raise ValueError(f"skeleton_diameter_window_m must be two distances (m) from 0 up, the first the nearer, "
+                             f"got {self.skeleton_diameter_window_m!r}")
+        object.__setattr__(self, "skeleton_diameter_window_m", (float(window[0]), float(window[1])))
 
 
 def _require(condition: bool, path, reason: str) -> None:
@@ -201,6 +217,10 @@ class BranchCompleter:
         self.format_version = version
         self.training_data_sha256 = values[META["training_data_sha256"]]
         self.has_skeleton = "skeleton" in outputs
+        # The model moves its skeleton centres onto circles fitted to the input cloud and takes their radii
+        # (training.model.ModelConfig.skeleton_scan_circle): radii that read a diameter (CompletionReading).
+        self.skeleton_radii_from_scan = self.has_skeleton and bool(
+            self.training_config.get("model", {}).get("skeleton_scan_circle", False))
 
         inputs = self.session.get_inputs()
         _require(len(inputs) == 1 and inputs[0].name == INPUT_NAME, path,

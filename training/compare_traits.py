@@ -4,12 +4,13 @@
         [--split test|val|train|all] [--trees PATTERN ...] [--every N] [--views V] [--out DIR]
 
 Every reading measures the same views of the same branches: the scan is the raw partial, a model
-is the median over its mirrored completions, its diameter the partial's where that median reads a
-thick branch (as in the Sim2Real report, whose budget file says how branches are measured). Errors
-are paired: a view counts for a trait only where the truth, the scan and every model measure it.
-Intervals resample whole trees, since one tree's branches are not independent. Each reading's traits
-are kept under OUT/readings, keyed by the model file's hash and the branches read, so a rerun, or a
-rerun with one more model, measures only what is new.
+is the median over its mirrored completions, its diameter its skeletons' for a model fitted to the
+scan's circles, else the partial's where that median reads a thick branch (as in the Sim2Real
+report, whose budget file says how branches are measured). Errors are paired: a view counts for a
+trait only where the truth, the scan and every model measure it. Intervals resample whole trees,
+since one tree's branches are not independent. Each reading's traits are kept under OUT/readings,
+keyed by the model file's hash and the branches read, so a rerun, or a rerun with one more model,
+measures only what is new.
 """
 
 from __future__ import annotations

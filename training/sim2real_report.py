@@ -36,8 +36,8 @@ from real2sim.pruning import PruningRules, prune
 from real2sim.qsm import read_qsm
 from real2sim.reference_traits import reference_branch_traits
 from real2sim.trait_metrics import ErrorSummary, cut_score, error_summary
-from real2sim.traits import (BranchTraits, TraitOptions, diameter_from_fallback, measure_branch, median_traits,
-                             scan_diameter_if_thick, scan_first)
+from real2sim.traits import (BranchTraits, TraitOptions, measure_branch, median_traits, scan_diameter_if_thick,
+                             scan_first, skeleton_diameter_mm, trunk_axis_from_centres, with_skeleton_diameter)
 
 BUDGET_FOLDER = Path(__file__).parent / "configs" / "report"
 DEFAULT_OUT = Path("reports") / "quickstart"
@@ -256,18 +256,30 @@ class Measurement:
 
 
 def row_clouds(row: Row, branches: list[TestBranch], view: int, completer=None,
-               mirror: tuple[int, int] = MIRRORS[0]) -> list[np.ndarray]:
-    """The clouds (branch-local metres) a row measures for one view of every test branch.
+               mirror: tuple[int, int] = MIRRORS[0]) -> tuple[list[np.ndarray], list | None]:
+    """The clouds (branch-local metres) a row measures for one view of every test branch, and its completions.
 
-    completer: the model row's onnx_export.runtime.BranchCompleter; its completions are of the
-    partials under mirror (one of MIRRORS).
+    completer: the model row's onnx_export.runtime.BranchCompleter; its completions
+    (BranchCompletion, else None) are of the partials under mirror (one of MIRRORS).
     """
     if row.cloud == "complete":
-        return [read_points(b.complete_path) for b in branches]
+        return [read_points(b.complete_path) for b in branches], None
     partials = [read_points(b.partial_paths[view]) for b in branches]
     if row.cloud == "partial":
-        return partials
-    return [c.dense for c in completer.complete_many(partials, mirror=mirror)]
+        return partials, None
+    completions = completer.complete_many(partials, mirror=mirror)
+    return [c.dense for c in completions], completions
+
+
+def skeleton_diameters_mm(completer: BranchCompleter, completions: list, branches: list[TestBranch],
+                          reading: CompletionReading) -> list:
+    """Each completion's real2sim.traits.skeleton_diameter_mm, None where it reads none; all None unless the
+    reading asks for them and the model's skeleton radii are the scan's circles."""
+    if not (reading.diameter_from_skeleton and completer.skeleton_radii_from_scan):
+        return [None] * len(branches)
+    trunks = [trunk_axis_from_centres(b.trunk_centres_m, b.trunk_radii_m) for b in branches]
+    return [skeleton_diameter_mm(c.skeleton, c.skeleton_radii, trunk, reading.skeleton_diameter_window_m)
+            for c, trunk in zip(completions, trunks)]
 
 
 def _traits_of(job: tuple) -> BranchTraits:
@@ -282,8 +294,10 @@ def measure_row(row: Row, branches: list[TestBranch], views: int, onnx_path: Pat
     """Measure every view of every test branch for one row; traits in workers processes, CD in this one.
 
     A model row's traits are the median over its completions of reading.mirrors mirrors of each
-    partial (real2sim.traits.median_traits), with the partial's diameter where that median reads at
-    least reading.scan_diameter_from_mm: from scan (BASELINE's measurements of the same views) when
+    partial (real2sim.traits.median_traits), the diameter the median of their skeletons' where
+    reading.diameter_from_skeleton and the model fits the scan's circles (skeleton_diameters_mm), else
+    the partial's where that median reads at least
+    reading.scan_diameter_from_mm: from scan (BASELINE's measurements of the same views) when
     given, else the partials are measured here. Its cloud and CD are the identity mirror's.
     """
     from concurrent.futures import ProcessPoolExecutor
@@ -307,18 +321,23 @@ def measure_row(row: Row, branches: list[TestBranch], views: int, onnx_path: Pat
 
     try:
         for view in range(views):
-            readings, clouds = [], None
+            readings, skeleton_readings, clouds = [], [], None
             for mirror in mirrors:
-                mirrored = row_clouds(row, branches, view, completer, mirror)
+                mirrored, completions = row_clouds(row, branches, view, completer, mirror)
                 if clouds is None:  # the unmirrored clouds: the row's cloud and CD
                     clouds = mirrored
                 readings.append(traits_of(mirrored))
+                if completions is not None:
+                    skeleton_readings.append(skeleton_diameters_mm(completer, completions, branches, reading))
             of_scans = (None if not thick_from_scan else
-                        traits_of(row_clouds(BASELINE, branches, view)) if scan_by_view is None else
+                        traits_of(row_clouds(BASELINE, branches, view)[0]) if scan_by_view is None else
                         [scan_by_view[(b.sample_id, view)] for b in branches])
             for index, (branch, cloud) in enumerate(zip(branches, clouds)):
                 branch_traits = (median_traits([of_mirror[index] for of_mirror in readings], "mirrored completions")
                                  if len(readings) > 1 else readings[0][index])
+                if skeleton_readings:
+                    branch_traits = with_skeleton_diameter(branch_traits, [of_mirror[index] for of_mirror in
+                                                                           skeleton_readings], "mirrored completions")
                 if of_scans is not None:
                     branch_traits = scan_diameter_if_thick(branch_traits, lambda: of_scans[index],
                                                            reading.scan_diameter_from_mm)
@@ -332,7 +351,8 @@ def measure_row(row: Row, branches: list[TestBranch], views: int, onnx_path: Pat
 
 
 def scan_first_measurements(row: Row, scan: list[Measurement], completed: list[Measurement]) -> list[Measurement]:
-    """Per view of each branch, the scan's traits with the completion's where the scan cannot measure one.
+    """Per view of each branch, real2sim.traits.scan_first: the scan's traits with the completion's where the scan
+    cannot measure one, and the completion's diameter where its skeleton gave it.
 
     The row's cloud and CD are those of the cloud its diameter came from.
     """
@@ -341,7 +361,7 @@ def scan_first_measurements(row: Row, scan: list[Measurement], completed: list[M
     for from_scan in scan:
         from_completion = by_view[(from_scan.branch.sample_id, from_scan.view)]
         traits = scan_first(from_scan.traits, lambda: from_completion.traits)
-        source = from_completion if diameter_from_fallback(from_scan.traits, from_completion.traits) else from_scan
+        source = from_completion if "diameter_mm" in traits.filled_from else from_scan
         measurements.append(Measurement(row.name, from_scan.branch, from_scan.view, traits, source.cd_l1_x1000,
                                         source.cloud_m))
     return measurements
@@ -485,9 +505,13 @@ def _reading_line(reading: CompletionReading) -> str:
     line = ("A model row measures the completion of each partial." if reading.mirrors == 1 else
             f"A model row's traits are, per trait, the median over the completions of the partial and of its first "
             f"{reading.mirrors - 1} x/y mirror(s) (each mirrored back); its CD is the unmirrored completion's.")
+    if reading.diameter_from_skeleton:
+        near, far = (100 * d for d in reading.skeleton_diameter_window_m)
+        line += (f" Its diameter is twice the median radius of the model's skeleton centres {near:g}-{far:g} cm "
+                 "beyond the trunk's surface, the median over the same completions, where the model has a skeleton.")
     if reading.scan_diameter_from_mm > 0:
-        line += (f" Where the completion reads a diameter of {reading.scan_diameter_from_mm:g} mm or more, the "
-                 "partial's own diameter is used.")
+        line += (f" Where a diameter read from the completed cloud is {reading.scan_diameter_from_mm:g} mm or more, "
+                 "the partial's own diameter is used.")
     return line
 
 

@@ -114,6 +114,10 @@ def test_bad_budget_files_and_datasets_are_refused(tmp_path, capsys):
     bad.write_text("[completion]\nmirrors = 5\n")
     with pytest.raises(ReportConfigError, match=r"bad\.toml: \[completion\]: mirrors must be 1 to 4, got 5"):
         load_report_config(bad)
+    bad.write_text("[completion]\nskeleton_diameter_window_m = [0.11, 0.01]\n")
+    with pytest.raises(ReportConfigError, match=r"bad\.toml: \[completion\]: skeleton_diameter_window_m must be two "
+                                                 r"distances"):
+        load_report_config(bad)
     bad.write_text("[completion]\nscan_diameter_from_mm = -15.0\n")
     with pytest.raises(ReportConfigError, match=r"bad\.toml: \[completion\]: scan_diameter_from_mm must be 0 "
                                                  r"\(never\) or more, got -15\.0"):
@@ -172,6 +176,8 @@ def test_a_model_rows_traits_are_the_median_over_its_mirrored_completions(report
     branches = test_branches(report / "data" / "fb", config.traits)
     table = {(r["tree_id"], r["branch_id"], r["view"]): r
              for r in csv.DictReader((report / "branches.csv").open()) if r["row"] == row.name}
+    # The tiny budget's models train without the scan's circles: their skeleton radii read no diameter.
+    assert completer.has_skeleton and not completer.skeleton_radii_from_scan
     spread = []
     for branch in branches[:3]:
         partial = read_points(branch.partial_paths[0])
@@ -198,6 +204,59 @@ def test_a_model_rows_traits_are_the_median_over_its_mirrored_completions(report
     assert max(spread) > 0  # the mirrors do read differently: the median is not one of them repeated
 
 
+def test_a_model_with_the_scans_circles_reads_its_diameter_from_its_mirrors_skeletons(report, monkeypatch):
+    from dataclasses import replace
+
+    from onnx_export.runtime import MIRRORS, BranchCompleter, CompletionReading
+    from real2sim.io_points import read_points
+    from real2sim.traits import skeleton_diameter_mm, trunk_axis_from_centres
+    from training import sim2real_report
+    from training.sim2real_report import BASELINE, MODEL_ROWS, measure_row, test_branches
+
+    def stand_in_skeleton(partial: np.ndarray, mirror) -> tuple[np.ndarray, np.ndarray]:
+        """A level line from the junction toward the partial's mean, 4 mm in radius plus 1 mm per mirror."""
+        direction = np.array([*partial.mean(axis=0)[:2], 0.0])
+        centres = np.linspace(0.0, 0.3, 100)[:, None] * direction / np.linalg.norm(direction)
+        return centres, np.full(100, 0.004 + 0.001 * MIRRORS.index(tuple(mirror)))
+
+    class CirclesModel(BranchCompleter):
+        """A tiny model whose skeleton is a stand-in: the tiny budget's models fit no scan circles."""
+
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            self.skeleton_radii_from_scan = True
+
+        def complete_many(self, clouds, seed=0, batch_size=16, mirror=MIRRORS[0]):
+            done = super().complete_many(clouds, seed, batch_size, mirror)
+            return [replace(c, skeleton=(line := stand_in_skeleton(np.asarray(p), mirror))[0], skeleton_radii=line[1])
+                    for c, p in zip(done, clouds)]
+
+    monkeypatch.setattr(sim2real_report, "BranchCompleter", CirclesModel)
+    config = load_report_config("tiny")
+    row = MODEL_ROWS[-1]
+    model = report / "models" / row.slug / "model.onnx"
+    branches = test_branches(report / "data" / "fb", config.traits)[:6]
+    scan = measure_row(BASELINE, branches, 1, None, config.traits, threads=1)
+    # The scan's rule at 1e-6 mm would give every branch the scan's diameter: it does not reach the skeleton's.
+    read = measure_row(row, branches, 1, model, config.traits, 1, reading=CompletionReading(scan_diameter_from_mm=1e-6),
+                       scan=scan)
+    cloud = measure_row(row, branches, 1, model, config.traits, 1, scan=scan,
+                        reading=CompletionReading(scan_diameter_from_mm=1e-6, diameter_from_skeleton=False))
+    window = CompletionReading().skeleton_diameter_window_m
+    for branch, measured, of_cloud in zip(branches, read, cloud):
+        trunk = trunk_axis_from_centres(branch.trunk_centres_m, branch.trunk_radii_m)
+        partial = read_points(branch.partial_paths[0])
+        diameters = [skeleton_diameter_mm(*stand_in_skeleton(partial, mirror), trunk, window) for mirror in MIRRORS]
+        assert None not in diameters and len(set(diameters)) == 4
+        assert measured.traits.diameter_mm == pytest.approx(float(np.median(diameters)), rel=1e-9)  # 11 mm
+        assert measured.traits.filled_from == {"diameter_mm": "skeleton"}
+        assert "median of 4 mirrored completions" in measured.traits.method["diameter_mm"]
+        # The other traits, the cloud and the CD are the completion's, as without the skeleton.
+        assert measured.traits.crotch_angle_deg == of_cloud.traits.crotch_angle_deg
+        assert measured.cd_l1_x1000 == of_cloud.cd_l1_x1000
+    assert any(m.traits.diameter_mm != c.traits.diameter_mm for m, c in zip(read, cloud))
+
+
 def test_a_model_row_reads_the_scans_diameter_only_where_its_completion_reads_thick(report):
     from onnx_export.runtime import CompletionReading
     from training.sim2real_report import BASELINE, MODEL_ROWS, measure_row, test_branches
@@ -209,7 +268,7 @@ def test_a_model_row_reads_the_scans_diameter_only_where_its_completion_reads_th
     scan = measure_row(BASELINE, branches, 1, None, config.traits, threads=1)
 
     def diameters(from_mm: float, of_scan=None) -> list:
-        reading = CompletionReading(mirrors=1, scan_diameter_from_mm=from_mm)
+        reading = CompletionReading(mirrors=1, scan_diameter_from_mm=from_mm, diameter_from_skeleton=False)
         return [m.traits.diameter_mm
                 for m in measure_row(row, branches, 1, model, config.traits, 1, reading=reading, scan=of_scan)]
 
