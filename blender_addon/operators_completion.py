@@ -19,6 +19,11 @@ PASSED_ON = ("real2sim_tree_id", "real2sim_tree_object", "real2sim_branch_id", "
 # The completed cloud's points are the unmirrored completion; mirror k of onnx_export.runtime.MIRRORS is kept
 # in this point attribute, so Compute Traits can take the median over them (CompletionReading).
 MIRRORED_DENSE = "real2sim_mirror_{}"
+# ... and its skeleton on the skeleton curve, for the diameter from the mirrors' skeletons.
+MIRRORED_SKELETON = "real2sim_mirror_{}_skeleton"
+# Whether the skeleton's radii are the scan's circles (BranchCompleter.skeleton_radii_from_scan): then they read
+# the diameter (CompletionReading.diameter_from_skeleton).
+RADII_FROM_SCAN = "real2sim_radii_from_scan"
 
 
 class REAL2SIM_OT_import_points(bpy.types.Operator, ImportHelper):
@@ -94,7 +99,7 @@ class REAL2SIM_OT_complete(SteppedOperator, bpy.types.Operator):
 
     def steps(self, context):
         from headless.point_cloud_objects import (point_cloud_object, points_world, skeleton_curve_object,
-                                                  write_point_vectors)
+                                                  write_point_vectors, write_skeleton_set)
         from onnx_export.runtime import CompletionReading, InvalidPointsError
         from real2sim.cloud_units import branch_units_problem
         from real2sim.polyline import skeleton_polyline
@@ -137,6 +142,10 @@ class REAL2SIM_OT_complete(SteppedOperator, bpy.types.Operator):
                 centres, radii = skeleton_polyline(result.skeleton, result.skeleton_radii, junction)
                 curve = skeleton_curve_object(f"{obj.name}_skeleton", centres, radii, collection)
                 curve[KIND] = "skeleton"
+                curve[RADII_FROM_SCAN] = completer.skeleton_radii_from_scan
+                for number, completion in enumerate(mirrored, start=1):
+                    write_skeleton_set(curve, MIRRORED_SKELETON.format(number), completion.skeleton,
+                                       completion.skeleton_radii)
                 dense["real2sim_skeleton"] = curve.name
                 self.made.append(curve)
             yield (index + 1) / len(clouds)

@@ -58,27 +58,54 @@ def mirrored_completions(obj: bpy.types.Object) -> list[np.ndarray]:
     return found
 
 
+def completed_skeletons(obj: bpy.types.Object, radii_from_scan_only: bool = False) -> list[tuple[np.ndarray, ...]]:
+    """The skeletons (world centres (S, 3), radii (S,)) of a completed cloud and of its mirrors' completions, as
+    Complete Branches kept them on its skeleton curve; [] without one, or, with radii_from_scan_only, when the
+    model's radii were not the scan's circles."""
+    from headless.point_cloud_objects import curve_points_world, skeleton_set_world
+
+    from .operators_completion import MIRRORED_SKELETON, RADII_FROM_SCAN
+
+    curve = bpy.data.objects.get(obj.get("real2sim_skeleton", ""))
+    if curve is None or curve.type != "CURVE" or not curve.data.splines:
+        return []
+    if radii_from_scan_only and not curve.get(RADII_FROM_SCAN, False):
+        return []
+    found = [curve_points_world(curve)]
+    while (skeleton := skeleton_set_world(curve, MIRRORED_SKELETON.format(len(found)))) is not None:
+        found.append(skeleton)
+    return found
+
+
 def measure_object(obj: bpy.types.Object, scene: bpy.types.Scene, options, scan_first: bool,
-                   predicted_skeleton: bool, scan_diameter_from_mm: float):
+                   predicted_skeleton: bool, reading):
     """BranchTraits of a branch cloud; scan first: a completion's scan, the completion filling what the scan cannot;
     predicted_skeleton: a completed cloud measured along its skeleton curve. A completed cloud without
     predicted_skeleton is read as the median over its mirrors' completions (real2sim.traits.median_traits).
-    Without scan first, a completed cloud read at scan_diameter_from_mm or thicker (0: never) takes its scan's
-    diameter (real2sim.traits.scan_diameter_if_thick)."""
+    reading (onnx_export.runtime.CompletionReading): with diameter_from_skeleton, a completed cloud's diameter
+    is its skeletons' where their radii are the scan's circles (real2sim.traits.skeleton_diameter_mm), with
+    scan first too; without scan first, a diameter read from the completed cloud at scan_diameter_from_mm
+    or thicker (0: never) is its scan's (scan_diameter_if_thick)."""
     from real2sim import traits
 
     def measure(cloud: bpy.types.Object):
         inputs = branch_inputs(cloud, scene, predicted_skeleton)
+        trunk = traits.trunk_axis_of(inputs.pop("trunk_points_m", None), inputs.pop("trunk_axis_m", None),
+                                     inputs.pop("trunk_radii_m", None), options)
         mirrored = [] if predicted_skeleton else mirrored_completions(cloud)  # the mirrors have no skeleton curve
-        return traits.measure_readings([inputs.pop("points_m"), *mirrored], "mirrored completions", **inputs,
-                                       options=options)
+        measured = traits.measure_readings([inputs.pop("points_m"), *mirrored], "mirrored completions", **inputs,
+                                           trunk_axis_m=trunk, options=options)
+        skeletons = completed_skeletons(cloud, radii_from_scan_only=True) if reading.diameter_from_skeleton else []
+        diameters = [traits.skeleton_diameter_mm(centres, radii, trunk, reading.skeleton_diameter_window_m)
+                     for centres, radii in skeletons]
+        return traits.with_skeleton_diameter(measured, diameters, "mirrored completions")
 
     scan = scan_of(obj)
     if scan is None:
         return measure(obj)
     if scan_first:
         return traits.scan_first(measure(scan), lambda: measure(obj))
-    return traits.scan_diameter_if_thick(measure(obj), lambda: measure(scan), scan_diameter_from_mm)
+    return traits.scan_diameter_if_thick(measure(obj), lambda: measure(scan), reading.scan_diameter_from_mm)
 
 
 def row_ids(obj: bpy.types.Object) -> tuple[str, str]:
@@ -118,7 +145,7 @@ class REAL2SIM_OT_compute_traits(SteppedOperator, bpy.types.Operator):
         settings.trait_rows.clear()
         for index, obj in enumerate(clouds):
             traits = measure_object(obj, scene, options, settings.traits_scan_first, settings.traits_predicted_skeleton,
-                                    reading.scan_diameter_from_mm)
+                                    reading)
             row = settings.trait_rows.add()
             row.tree_id, row.branch_id = row_ids(obj)
             row.object_name = obj.name

@@ -191,6 +191,30 @@ def skeleton_curve_object(name: str, centers_m: np.ndarray, radii_m: np.ndarray,
     return obj
 
 
+def write_skeleton_set(obj: bpy.types.Object, name: str, centres_m: np.ndarray, radii_m: np.ndarray) -> None:
+    """Keep a further skeleton, centres (S, 3) world metres and radii (S,), on an object: a custom property.
+
+    Stored in the object's frame, so it moves with the object; it is not drawn.
+    """
+    centres = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
+    radii = np.asarray(radii_m, dtype=np.float64).reshape(-1)
+    if len(radii) != len(centres):
+        raise ValueError(f"{len(centres)} centres but {len(radii)} radii for {obj.name}")
+    # matrix_basis, not matrix_world: a just-made object's world matrix is updated only later
+    inverse = np.linalg.inv(np.array(obj.matrix_basis, dtype=np.float64))
+    local = centres @ inverse[:3, :3].T + inverse[:3, 3]
+    obj[name] = np.column_stack([local, radii]).ravel().tolist()
+
+
+def skeleton_set_world(obj: bpy.types.Object, name: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """A skeleton kept by write_skeleton_set: world centres (S, 3) and radii (S,) float64, or None if there is none."""
+    if name not in obj:
+        return None
+    values = np.asarray(obj[name], dtype=np.float64).reshape(-1, 4)
+    matrix = np.array(obj.matrix_world, dtype=np.float64)
+    return values[:, :3] @ matrix[:3, :3].T + matrix[:3, 3], values[:, 3].copy()
+
+
 def curve_points_world(obj: bpy.types.Object) -> tuple[np.ndarray, np.ndarray]:
     """World centres (S, 3) float64 and radii (S,) of a curve object's first spline."""
     points = obj.data.splines[0].points

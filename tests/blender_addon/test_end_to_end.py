@@ -169,7 +169,7 @@ def test_export_dataset_writes_a_dataset_that_passes_the_check(loop):
 
 def test_complete_makes_completed_points_and_a_skeleton_curve_with_the_predicted_radii(loop, tiny_models):
     pytest.importorskip("onnxruntime")
-    from blender_addon.operators_traits import branch_inputs, mirrored_completions
+    from blender_addon.operators_traits import branch_inputs, completed_skeletons, mirrored_completions
     from headless.point_cloud_objects import curve_points_world, points_world
     from onnx_export.runtime import MIRRORS, BranchCompleter
     from real2sim.polyline import arc_length_m, skeleton_polyline
@@ -193,6 +193,16 @@ def test_complete_makes_completed_points_and_a_skeleton_curve_with_the_predicted
             np.testing.assert_allclose(points, completer.complete(points_world(obj), mirror=mirror).dense, atol=1e-5)
         centers, radii = curve_points_world(curve)
         assert curve.data.splines[0].type == "POLY" and curve.data.bevel_depth == 1.0
+        # ... and their skeletons on the curve, in its frame: the first is the curve itself.
+        skeletons = completed_skeletons(dense)
+        assert len(skeletons) == len(MIRRORS)
+        np.testing.assert_allclose(skeletons[0][0], centers)
+        np.testing.assert_allclose(skeletons[0][1], radii)
+        assert curve["real2sim_radii_from_scan"] == completer.skeleton_radii_from_scan
+        for mirror, (kept_centres, kept_radii) in zip(MIRRORS[1:], skeletons[1:]):
+            mirrored = completer.complete(points_world(obj), mirror=mirror)
+            np.testing.assert_allclose(kept_centres, mirrored.skeleton, atol=1e-5)
+            np.testing.assert_allclose(kept_radii, mirrored.skeleton_radii, rtol=1e-6, atol=1e-9)
         # The predicted skeleton is a set: the curve orders it from the junction outward.
         junction = np.asarray(obj["real2sim_junction_m"], dtype=np.float64)
         ordered, ordered_radii = skeleton_polyline(expected.skeleton, expected.skeleton_radii, junction)
@@ -226,6 +236,7 @@ def test_scan_first_measures_the_scan_and_takes_from_the_completion_only_its_gap
     gappy["real2sim_source_object"] = sparse.name
     try:
         assert settings.traits_scan_first  # the default
+        settings.completion_diameter_from_skeleton = False  # the clouds' readings (the skeletons': a later test)
         # A tiny model's 512 points give no circles without its skeleton; along it they measure something.
         settings.traits_predicted_skeleton = True
         select(completed)
@@ -277,6 +288,7 @@ def test_scan_first_measures_the_scan_and_takes_from_the_completion_only_its_gap
         settings.property_unset("traits_scan_first")
         settings.property_unset("traits_predicted_skeleton")
         settings.property_unset("completion_scan_diameter_from_mm")
+        settings.property_unset("completion_diameter_from_skeleton")
         if "sparse_scan" in bpy.data.objects:
             bpy.data.objects.remove(bpy.data.objects["sparse_scan"])
 
@@ -305,6 +317,7 @@ def test_predicted_skeleton_setting_measures_a_completion_along_its_skeleton_cur
     assert len(mirrors) == 3 and median.row() != estimated.row()
     try:
         settings.traits_scan_first = False
+        settings.completion_diameter_from_skeleton = False  # the clouds' readings (the skeletons': the next test)
         select([obj])
         for on, expected in ((True, along), (False, median)):
             settings.traits_predicted_skeleton = on
@@ -317,6 +330,69 @@ def test_predicted_skeleton_setting_measures_a_completion_along_its_skeleton_cur
     finally:
         settings.property_unset("traits_scan_first")
         settings.property_unset("traits_predicted_skeleton")
+        settings.property_unset("completion_diameter_from_skeleton")
+
+
+def test_a_completions_diameter_is_the_median_of_its_mirrors_skeletons_beyond_the_trunk(loop):
+    from blender_addon.operators_completion import MIRRORED_SKELETON, RADII_FROM_SCAN
+    from blender_addon.operators_traits import branch_inputs, completed_skeletons
+    from headless.point_cloud_objects import skeleton_curve_object, write_skeleton_set
+    from onnx_export.runtime import CompletionReading
+    from real2sim.traits import TraitOptions, measure_branch, skeleton_diameter_mm, trunk_axis_from_centres
+
+    completed = sorted((o for o in bpy.data.objects if o.get("real2sim_kind") == "completed"), key=lambda o: o.name)
+    if not completed:
+        pytest.skip("needs the completed clouds of the completion test")
+    settings, scene = bpy.context.scene.real2sim, bpy.context.scene
+    assert settings.completion_diameter_from_skeleton  # the default
+    obj, kept = completed[0], completed[0]["real2sim_skeleton"]
+    # A tiny model's skeleton is a knot 0.2-0.3 m from the trunk, so a stand-in: four skeletons running level
+    # from the trunk's axis at the junction, 12 to 4 mm in radius, each mirror 10 % thicker than the last.
+    inputs = branch_inputs(obj, scene)
+    trunk = trunk_axis_from_centres(inputs["trunk_axis_m"], inputs["trunk_radii_m"])
+    on_axis = trunk.centres_m[np.argmin(np.linalg.norm(trunk.centres_m - inputs["junction_m"], axis=1))]
+    centres = on_axis + np.linspace(0.0, 0.3, 100)[:, None] * np.array([0.8, 0.6, 0.0])
+    radii = [np.linspace(0.012, 0.004, 100) * 1.1 ** k for k in range(4)]
+    curve = skeleton_curve_object("stand_in_skeleton", centres, radii[0], scene.collection)
+    curve[RADII_FROM_SCAN] = True  # as Complete Branches marks a model's that fits the scan's circles
+    for number in range(1, 4):
+        write_skeleton_set(curve, MIRRORED_SKELETON.format(number), centres, radii[number])
+    obj["real2sim_skeleton"] = curve.name
+    window = CompletionReading().skeleton_diameter_window_m
+    expected = [skeleton_diameter_mm(centres, r, trunk, window) for r in radii]
+    assert all(d is not None for d in expected) and len(set(expected)) == 4
+    try:
+        assert len(completed_skeletons(obj)) == 4
+        settings.traits_scan_first = False
+        settings.completion_scan_diameter_from_mm = 1e-6  # the scan's rule mends the cloud's diameter only
+        select([obj])
+        assert bpy.ops.real2sim.compute_traits() == {"FINISHED"}
+        row = settings.trait_rows[0]
+        assert row.diameter_mm == pytest.approx(float(np.median(expected)), rel=1e-5)
+        assert "median of 4 mirrored completions" in row.notes and "from scan" not in row.notes
+        # Scan first: the same diameter, every other trait the scan's where it measures one.
+        settings.traits_scan_first = True
+        scan_traits = measure_branch(**branch_inputs(bpy.data.objects[obj["real2sim_source_object"]], scene),
+                                     options=TraitOptions())
+        assert bpy.ops.real2sim.compute_traits() == {"FINISHED"}
+        first = settings.trait_rows[0]
+        assert first.diameter_mm == pytest.approx(float(np.median(expected)), rel=1e-5)
+        assert "diameter_mm: from completion: 2 x the median skeleton radius" in first.notes
+        if scan_traits.crotch_angle_deg is not None:
+            assert first.crotch_angle_deg == pytest.approx(scan_traits.crotch_angle_deg, rel=1e-6)
+        settings.traits_scan_first = False
+        cloud_notes = None
+        for flag, on in ((True, False), (False, True)):  # the setting off, or radii not the scan's: the cloud's
+            curve[RADII_FROM_SCAN], settings.completion_diameter_from_skeleton = flag, on
+            assert bpy.ops.real2sim.compute_traits() == {"FINISHED"}
+            assert "skeleton radius" not in settings.trait_rows[0].notes
+            assert cloud_notes in (None, settings.trait_rows[0].notes)
+            cloud_notes = settings.trait_rows[0].notes
+    finally:
+        obj["real2sim_skeleton"] = kept
+        bpy.data.objects.remove(curve)
+        for name in ("traits_scan_first", "completion_scan_diameter_from_mm", "completion_diameter_from_skeleton"):
+            settings.property_unset(name)
 
 
 def test_traits_table_is_measure_branch_on_each_cloud_and_exports_as_csv(loop):
