@@ -197,8 +197,11 @@ def test_model_setting_reads_a_checkpoint_with_scan_circles(tmp_path):
     assert not torch.load(checkpoint, weights_only=True)["config"]["model"].get("skeleton_scan_circle", False)
     _, model, _ = load_model(checkpoint, expected)
     x = normalised_inputs(model.config.input_points, 2)
-    plain = BranchCompleter(plain_path, threads=2).run_normalised(x)["skeleton"]
-    circles = BranchCompleter(circles_path, threads=2).run_normalised(x)["skeleton"]
+    plain_completer, circles_completer = BranchCompleter(plain_path, threads=2), BranchCompleter(circles_path, threads=2)
+    # Only the circles' radii read a diameter (CompletionReading.diameter_from_skeleton).
+    assert circles_completer.skeleton_radii_from_scan and not plain_completer.skeleton_radii_from_scan
+    plain = plain_completer.run_normalised(x)["skeleton"]
+    circles = circles_completer.run_normalised(x)["skeleton"]
     with torch.no_grad():
         eager = model(torch.from_numpy(x))["skeleton"].numpy()
     assert np.abs(circles - plain).max() > 0.01  # the circles moved the centres of the same weights
