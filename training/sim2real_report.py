@@ -507,8 +507,9 @@ def _reading_line(reading: CompletionReading) -> str:
             f"{reading.mirrors - 1} x/y mirror(s) (each mirrored back); its CD is the unmirrored completion's.")
     if reading.diameter_from_skeleton:
         near, far = (100 * d for d in reading.skeleton_diameter_window_m)
-        line += (f" Its diameter is twice the median radius of the model's skeleton centres {near:g}-{far:g} cm "
-                 "beyond the trunk's surface, the median over the same completions, where the model has a skeleton.")
+        line += (f" For a model whose skeleton radii are the scan's circles (exported with skeleton_scan_circle), "
+                 f"its diameter is twice the median radius of its skeleton centres {near:g}-{far:g} cm beyond the "
+                 "trunk's surface, the median over the same completions.")
     if reading.scan_diameter_from_mm > 0:
         line += (f" Where a diameter read from the completed cloud is {reading.scan_diameter_from_mm:g} mm or more, "
                  "the partial's own diameter is used.")
@@ -535,7 +536,7 @@ How to read it:
 - Every row is measured by the same characterizer (real2sim.traits, diameter method
   `{config.traits.diameter_method}`, radii above {config.traits.max_trunk_radius_fraction} x the trunk radius
   rejected), with the built trunk axis and the junction (the branch frame's origin) given to all rows alike, and its
-  own estimated skeleton (the joint models' predicted skeletons are not used for traits).
+  own estimated skeleton (a joint model's predicted skeleton is used only for the diameter, below).
 - MAE, MAPE and RMSE are over the cases where the trait could be measured (the last column says how many);
   CD-l1 x 1000 is in mm against the complete cloud; cut precision / recall pool every view of every test tree
   (a precision or recall with no cut to count is shown as 0).
