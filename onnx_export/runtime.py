@@ -128,9 +128,9 @@ class CompletionReading:
     # beyond the trunk's surface (real2sim.traits.skeleton_diameter_mm), the median over the mirrors, for a
     # model whose radii are the scan's circles (BranchCompleter.skeleton_radii_from_scan; a radius head's read
     # 3-5 mm off, session 17); the completed cloud's where the model has no such skeleton, the trunk is not
-    # known or no centre lies there. It read 0.52x and 0.66x the scan's error on validation at two seeds
-    # (0.80x and 0.84x for the scan's diameter from 15 mm), and closer than the scan on the unseen trees and
-    # test too; the window was chosen on validation (docs/training.md, session 41).
+    # known or no centre lies there. It read 0.52x, 0.66x and 0.66x the scan's error on validation at three
+    # seeds (0.80x and 0.84x for the scan's diameter from 15 mm at the first two), and closer than the scan on
+    # the unseen trees and test too; the window was chosen on validation (docs/training.md, session 41).
     diameter_from_skeleton: bool = True
     skeleton_diameter_window_m: tuple[float, float] = (0.01, 0.11)
 
