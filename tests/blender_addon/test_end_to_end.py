@@ -378,8 +378,8 @@ def test_a_completions_diameter_is_the_median_of_its_mirrors_skeletons_beyond_th
         first = settings.trait_rows[0]
         assert first.diameter_mm == pytest.approx(float(np.median(expected)), rel=1e-5)
         assert "diameter_mm: from completion: 2 x the median skeleton radius" in first.notes
-        if scan_traits.crotch_angle_deg is not None:
-            assert first.crotch_angle_deg == pytest.approx(scan_traits.crotch_angle_deg, rel=1e-6)
+        assert scan_traits.crotch_angle_deg is not None  # the biggest branch's scan measures all (an earlier test)
+        assert first.crotch_angle_deg == pytest.approx(scan_traits.crotch_angle_deg, rel=1e-6)
         settings.traits_scan_first = False
         cloud_notes = None
         for flag, on in ((True, False), (False, True)):  # the setting off, or radii not the scan's: the cloud's
