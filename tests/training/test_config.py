@@ -84,11 +84,21 @@ def test_small_push_is_small_with_the_radius_head_and_the_straight_through_push_
     assert (push.size, push.variant) == ("small", "joint-gsv")
 
 
+def test_small_circle_is_small_push_with_the_scan_circles_for_the_fourteen_epochs_measured():
+    from dataclasses import asdict
+
+    push, circle = load_config("small_push"), load_config("small_circle")
+    changed = {section: {k: (v, asdict(getattr(circle, section))[k]) for k, v in asdict(getattr(push, section)).items()
+                         if asdict(getattr(circle, section))[k] != v} for section in ("model", "train", "loss")}
+    assert changed == {"model": {"skeleton_scan_circle": (False, True)}, "train": {"epochs": (20, 14)}, "loss": {}}
+    assert (circle.size, circle.variant) == ("small", "joint-gsv")
+
+
 def test_the_built_in_names_are_the_shipped_files_and_the_cli_help_lists_them(capsys):
     from training.config import built_in_config_names
     from training.train import main
 
-    assert built_in_config_names() == ["paper", "small", "small_push", "tiny"]
+    assert built_in_config_names() == ["paper", "small", "small_circle", "small_push", "tiny"]
     with pytest.raises(SystemExit):
         main(["--help"])
-    assert "paper, small, small_push, tiny" in " ".join(capsys.readouterr().out.split())
+    assert "paper, small, small_circle, small_push, tiny" in " ".join(capsys.readouterr().out.split())
