@@ -68,13 +68,15 @@ def test_a_section_that_is_not_a_table_is_refused_by_name(tmp_path):
         load_config(write(tmp_path / "odd.toml", "train = 3\n"))
 
 
-def test_small_push_is_small_with_the_radius_head_and_the_straight_through_push_only():
+def changed(a, b) -> dict:
+    """{key: (a's value, b's value)} for the keys of two settings dataclasses whose values differ."""
     from dataclasses import asdict
 
-    small, push = load_config("small"), load_config("small_push")
+    return {k: (asdict(a)[k], asdict(b)[k]) for k in asdict(a) if asdict(a)[k] != asdict(b)[k]}
 
-    def changed(a, b):
-        return {k: (asdict(a)[k], asdict(b)[k]) for k in asdict(a) if asdict(a)[k] != asdict(b)[k]}
+
+def test_small_push_is_small_with_the_radius_head_and_the_straight_through_push_only():
+    small, push = load_config("small"), load_config("small_push")
 
     assert changed(small.model, push.model) == {
         "skeleton_radius_head": (False, True), "dense_outside_skeleton": (False, True),
@@ -85,12 +87,11 @@ def test_small_push_is_small_with_the_radius_head_and_the_straight_through_push_
 
 
 def test_small_circle_is_small_push_with_the_scan_circles_for_the_fourteen_epochs_measured():
-    from dataclasses import asdict
-
     push, circle = load_config("small_push"), load_config("small_circle")
-    changed = {section: {k: (v, asdict(getattr(circle, section))[k]) for k, v in asdict(getattr(push, section)).items()
-                         if asdict(getattr(circle, section))[k] != v} for section in ("model", "train", "loss")}
-    assert changed == {"model": {"skeleton_scan_circle": (False, True)}, "train": {"epochs": (20, 14)}, "loss": {}}
+
+    assert changed(push.model, circle.model) == {"skeleton_scan_circle": (False, True)}
+    assert changed(push.train, circle.train) == {"epochs": (20, 14)}
+    assert changed(push.loss, circle.loss) == {}
     assert (circle.size, circle.variant) == ("small", "joint-gsv")
 
 
