@@ -145,6 +145,8 @@ class ModelConfig:
     # Wider reaches tried in turn, from the same start, for the centres that no narrower one fits a
     # circle around: a thick branch's circle is wider than skeleton_scan_circle_reach, and a wide window
     # around a thin one takes in its neighbours' points and reads it thick (session 39, docs/training.md).
+    # Tried in eval mode only (export, training.evaluate, validation), never in a training step: trained
+    # with them, run 53 read validation 0.31 mm further than run 52, trained without them (session 43).
     skeleton_scan_circle_wider_reaches: tuple[float, ...] = ()
     skeleton_scan_circle_iterations: int = 2
     skeleton: bool = True
@@ -706,8 +708,9 @@ class SkeletonHead(nn.Module):
     config.skeleton_radius_scan_neighbours = k, the log distances to its k nearest scan points; with
     config.skeleton_radius_scan_spread = k, the log spread of its k nearest scan points, scan_log_spread).
     With config.skeleton_scan_circle each centre then moves onto the axis of the scan's circle around it
-    (onto_scan_circle), the base is taken from the moved centres, and wherever a circle fits its radius
-    replaces the head's (which the radius loss then trains only where none fits). The weights, place and
+    (onto_scan_circle; its wider reaches in eval mode only), the base is taken from the moved centres, and
+    wherever a circle fits its radius replaces the head's (which the radius loss then trains only where none
+    fits). The weights, place and
     base are detached, so the radius loss's gradient reaches neither the centres nor the published radius
     directly; through q and the global feature it reaches the skeleton decoder and the encoder, which
     the centres depend on too.
@@ -758,8 +761,9 @@ class SkeletonHead(nn.Module):
             skeleton = skeleton + self.CENTRE_OFFSET_LIMIT * torch.tanh(self.centre_offset(features))
         circle_valid = None
         if self.scan_circle:
-            shift, circle_radius, circle_valid = onto_scan_circle(skeleton.detach(), partial.detach(),
-                                                                  *self.scan_circle_window)
+            half_length, reaches, iterations = self.scan_circle_window
+            shift, circle_radius, circle_valid = onto_scan_circle(skeleton.detach(), partial.detach(), half_length,
+                                                                  reaches[:1] if self.training else reaches, iterations)
             skeleton = skeleton + shift
         nearest = ops.square_distances(xyz, skeleton).amin(dim=-1).clamp_min(1e-12).sqrt()  # B Q
         base = (weights.transpose(1, 2) @ nearest.unsqueeze(-1)).squeeze(-1)

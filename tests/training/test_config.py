@@ -89,7 +89,8 @@ def test_small_push_is_small_with_the_radius_head_and_the_straight_through_push_
 def test_small_circle_is_small_push_with_the_scan_circles_for_the_fourteen_epochs_measured():
     push, circle = load_config("small_push"), load_config("small_circle")
 
-    assert changed(push.model, circle.model) == {"skeleton_scan_circle": (False, True)}
+    assert changed(push.model, circle.model) == {"skeleton_scan_circle": (False, True),
+                                                 "skeleton_scan_circle_wider_reaches": ((), (0.09, 0.12))}
     assert changed(push.train, circle.train) == {"epochs": (20, 14)}
     assert changed(push.loss, circle.loss) == {}
     assert (circle.size, circle.variant) == ("small", "joint-gsv")

@@ -419,6 +419,25 @@ def test_onto_scan_circle_widens_only_for_the_centres_that_no_narrower_reach_fit
         assert torch.equal(narrow_out[0, thin_rows], widened_out[0, thin_rows])
 
 
+def test_the_wider_scan_circle_reaches_are_tried_in_eval_mode_only(monkeypatch):
+    import training.model as model_module
+
+    asked = []
+
+    def recording(centres, scan, half_length, reaches, iterations):
+        asked.append(tuple(reaches))
+        return onto_scan_circle(centres, scan, half_length, reaches, iterations)
+
+    monkeypatch.setattr(model_module, "onto_scan_circle", recording)
+    model = _model(ModelConfig.tiny(skeleton_radius_head=True, **SCAN_CIRCLE,
+                                    skeleton_scan_circle_wider_reaches=(0.3, 0.4)))
+    partial = _cloud(2, TINY.input_points)
+    model.train()(partial)
+    with torch.no_grad():
+        model.eval()(partial)
+    assert asked == [(0.2,), (0.2, 0.3, 0.4)]
+
+
 def test_skeleton_scan_circle_moves_the_centres_without_a_gradient_and_gives_the_radii():
     config = ModelConfig.tiny(skeleton_radius_head=True, **SCAN_CIRCLE)
     headed = _model(config).eval()
