@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import subprocess
@@ -68,12 +69,15 @@ def linux_zip(tmp_path_factory, wheel_cache) -> Path:
     return zips[0]
 
 
-def test_the_zip_holds_the_addon_the_manifest_and_the_wheels_but_no_numpy(linux_zip):
+def test_the_zip_holds_the_addon_the_manifest_the_wheels_and_the_bundled_model_but_no_numpy(linux_zip):
     import real2sim
 
     with zipfile.ZipFile(linux_zip) as archive:
         names = archive.namelist()
         manifest = tomllib.loads(archive.read("blender_manifest.toml").decode())
+        project_wheel = next(n for n in names if n.startswith("wheels/real2sim_branches-"))
+        with zipfile.ZipFile(io.BytesIO(archive.read(project_wheel))) as wheel:
+            model = wheel.read("onnx_export/models/branch_completion.onnx")
     assert manifest["version"] == real2sim.__version__ and manifest["blender_version_min"] == "4.2.0"
     assert manifest["license"] == ["SPDX:GPL-3.0-or-later"] and "files" in manifest["permissions"]
     assert manifest["build"]["generated"]["platforms"] == ["linux-x64"]
@@ -84,6 +88,7 @@ def test_the_zip_holds_the_addon_the_manifest_and_the_wheels_but_no_numpy(linux_
     modules = {n for n in names if n.endswith(".py")}
     assert {"__init__.py", "panels.py", "properties.py", "preferences.py", "operators_tree.py"} <= modules
     assert "build.py" not in modules
+    assert model == (REPOSITORY_ROOT / "onnx_export" / "models" / "branch_completion.onnx").read_bytes()
 
 
 def test_blenders_validator_passes_the_zip(linux_zip):

@@ -1,0 +1,60 @@
+"""The bundled model (onnx_export/models/branch_completion.onnx): what docs/onnx.md says of it holds."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+pytest.importorskip("onnxruntime")
+
+from onnx_export.runtime import META, BranchCompleter, CompletionReading, default_model_path  # noqa: E402
+from real2sim.io_points import read_points  # noqa: E402
+from real2sim.traits import measure_branch, skeleton_diameter_mm, trunk_axis_from_centres  # noqa: E402
+from training.config import load_config  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def bundled() -> BranchCompleter:
+    assert default_model_path().is_file(), f"{default_model_path()} is missing: the extension ships without a model"
+    return BranchCompleter(default_model_path(), threads=2)
+
+
+def test_the_bundled_model_is_small_circle_at_its_last_epoch(bundled):
+    shipped, recipe = bundled.training_config, load_config("small_circle").to_dict()
+    checkpoint = json.loads(bundled.metadata[META["checkpoint"]])
+    assert (checkpoint["stage"], checkpoint["epoch"]) == (2, recipe["train"]["epochs"])
+    # Run 52 trained before small_circle.toml named the wider windows; its export added them.
+    assert checkpoint["model_settings"] == {"skeleton_scan_circle_wider_reaches": [0.09, 0.12]}
+    assert shipped["model"] == recipe["model"] and shipped["loss"] == recipe["loss"]
+    # Its own seed; and it trained an epoch at a time (--epochs) from a config whose last epoch was 20.
+    same = {name for name in recipe["train"] if name not in ("seed", "epochs")}
+    assert {name: shipped["train"][name] for name in same} == {name: recipe["train"][name] for name in same}
+    assert bundled.skeleton_radii_from_scan  # so the report and Blender read its diameters from its skeleton
+
+
+def test_on_trees_it_never_saw_the_bundled_model_reads_diameters_closer_than_the_scan(report, bundled):
+    """The tiny report's six trees (seed 0) are not among its training trees (seeds 100 and 300)."""
+    from training.sim2real_report import load_report_config, test_branches
+
+    config = load_report_config("tiny")
+    reading = CompletionReading()
+    truth, scan, model = [], [], []
+    for branch in test_branches(report / "data" / "fb", config.traits, "all"):
+        partial = read_points(branch.partial_paths[0])
+        trunk = trunk_axis_from_centres(branch.trunk_centres_m, branch.trunk_radii_m)
+        skeletons = [skeleton_diameter_mm(c.skeleton, c.skeleton_radii, trunk, reading.skeleton_diameter_window_m)
+                     for c in bundled.complete_mirrored(partial, mirrors=reading.mirrors)]
+        skeletons = [d for d in skeletons if d is not None]
+        scanned = measure_branch(partial, trunk_axis_m=branch.trunk_centres_m, trunk_radii_m=branch.trunk_radii_m,
+                                 junction_m=np.zeros(3), options=config.traits).diameter_mm
+        if skeletons and scanned is not None and branch.truth.diameter_mm is not None:
+            truth.append(branch.truth.diameter_mm)
+            scan.append(scanned)
+            model.append(float(np.median(skeletons)))
+    truth, scan, model = map(np.asarray, (truth, scan, model))
+    assert len(truth) >= 60
+    scan_error, model_error = np.abs(scan - truth).mean(), np.abs(model - truth).mean()
+    assert model_error < min(0.8 * scan_error, 2.0), (model_error, scan_error)  # 1.18 mm against 2.35 (113 views)
