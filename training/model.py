@@ -710,10 +710,9 @@ class SkeletonHead(nn.Module):
     With config.skeleton_scan_circle each centre then moves onto the axis of the scan's circle around it
     (onto_scan_circle; its wider reaches in eval mode only), the base is taken from the moved centres, and
     wherever a circle fits its radius replaces the head's (which the radius loss then trains only where none
-    fits). The weights, place and
-    base are detached, so the radius loss's gradient reaches neither the centres nor the published radius
-    directly; through q and the global feature it reaches the skeleton decoder and the encoder, which
-    the centres depend on too.
+    fits). The weights, place and base are detached, so the radius loss's gradient reaches neither the
+    centres nor the published radius directly; through q and the global feature it reaches the skeleton
+    decoder and the encoder, which the centres depend on too.
     """
 
     # Only a guard against overflow on scans unlike the training data: a bound that training can reach
