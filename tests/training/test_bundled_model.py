@@ -12,7 +12,7 @@ pytest.importorskip("onnxruntime")
 
 from onnx_export.runtime import META, BranchCompleter, CompletionReading, default_model_path  # noqa: E402
 from real2sim.io_points import read_points  # noqa: E402
-from real2sim.traits import measure_branch, skeleton_diameter_mm, trunk_axis_from_centres  # noqa: E402
+from real2sim.traits import measure_branch  # noqa: E402
 from training.config import load_config  # noqa: E402
 
 
@@ -37,23 +37,22 @@ def test_the_bundled_model_is_small_circle_at_its_last_epoch(bundled):
 
 def test_on_trees_it_never_saw_the_bundled_model_reads_diameters_closer_than_the_scan(report, bundled):
     """The tiny report's six trees (seed 0) are not among its training trees (seeds 100 and 300)."""
-    from training.sim2real_report import load_report_config, test_branches
+    from training.sim2real_report import load_report_config, skeleton_diameters_mm, test_branches
 
     config = load_report_config("tiny")
     reading = CompletionReading()
     truth, scan, model = [], [], []
     for branch in test_branches(report / "data" / "fb", config.traits, "all"):
         partial = read_points(branch.partial_paths[0])
-        trunk = trunk_axis_from_centres(branch.trunk_centres_m, branch.trunk_radii_m)
-        skeletons = [skeleton_diameter_mm(c.skeleton, c.skeleton_radii, trunk, reading.skeleton_diameter_window_m)
-                     for c in bundled.complete_mirrored(partial, mirrors=reading.mirrors)]
-        skeletons = [d for d in skeletons if d is not None]
+        completions = bundled.complete_mirrored(partial, mirrors=reading.mirrors)
+        skeletons = [d for d in skeleton_diameters_mm(bundled, completions, [branch] * len(completions), reading)
+                     if d is not None]
         scanned = measure_branch(partial, trunk_axis_m=branch.trunk_centres_m, trunk_radii_m=branch.trunk_radii_m,
                                  junction_m=np.zeros(3), options=config.traits).diameter_mm
         if skeletons and scanned is not None and branch.truth.diameter_mm is not None:
             truth.append(branch.truth.diameter_mm)
             scan.append(scanned)
-            model.append(float(np.median(skeletons)))
+            model.append(float(np.median(skeletons)))  # as real2sim.traits.with_skeleton_diameter reads them
     truth, scan, model = map(np.asarray, (truth, scan, model))
     assert len(truth) >= 60
     scan_error, model_error = np.abs(scan - truth).mean(), np.abs(model - truth).mean()
