@@ -27,7 +27,8 @@ def test_the_bundled_model_is_small_circle_at_its_last_epoch(bundled):
     checkpoint = json.loads(bundled.metadata[META["checkpoint"]])
     assert (checkpoint["stage"], checkpoint["epoch"]) == (2, recipe["train"]["epochs"])
     # Run 52 trained before small_circle.toml named the wider windows; its export added them.
-    assert checkpoint["model_settings"] == {"skeleton_scan_circle_wider_reaches": [0.09, 0.12]}
+    wider = "skeleton_scan_circle_wider_reaches"
+    assert checkpoint["model_settings"] == {wider: recipe["model"][wider]} and recipe["model"][wider]
     assert shipped["model"] == recipe["model"] and shipped["loss"] == recipe["loss"]
     # Its own seed; and it trained an epoch at a time (--epochs) from a config whose last epoch was 20.
     same = {name for name in recipe["train"] if name not in ("seed", "epochs")}
