@@ -24,52 +24,14 @@ from real2sim.dataset import (
     read_plan,
     sample_id,
     split_counts,
-    write_plan,
     write_sample,
     write_samples_record,
 )
 from real2sim.io_points import write_pcd
 
+from dataset_samples import TAX, TREES, VIEWS, build_dataset, random_labels, random_skeleton, random_views
+
 REPOSITORY_ROOT = Path(__file__).resolve().parents[2]
-TREES = ["t0", "t1", "t2", "t3"]
-VIEWS = 2
-TAX = "apple_branch"
-
-
-def _labels(rng, n: int) -> dict:
-    return {"branch_id": rng.integers(0, 5, n), "station_id": rng.integers(0, 4, n),
-            "ghost": rng.integers(0, 2, n).astype(bool)}
-
-
-def _views(rng) -> list:
-    views = []
-    for _ in range(VIEWS):
-        n = int(rng.integers(5, 40))
-        views.append((rng.normal(size=(n, 3)) * 0.1, _labels(rng, n)))
-    return views
-
-
-def _skeleton(rng) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    directions = rng.normal(size=(100, 3))
-    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-    return rng.normal(size=(100, 3)) * 0.2, rng.uniform(0.005, 0.03, 100), directions
-
-
-def build_dataset(root: Path) -> DatasetLayout:
-    """A tiny valid dataset through the public API: 4 trees, 2 samples each, 2 views."""
-    layout = DatasetLayout(root, "branches")
-    assignment = assign_splits(TREES, seed=7)
-    write_plan(layout, {"views": VIEWS, "seed": 7, "parameters": {"scanner": "synthetic", "noise_m": 0.002},
-                        "split": assignment})
-    rng = np.random.default_rng(0)
-    for tree in TREES:
-        split = assignment[tree]
-        ids = [sample_id(tree, b) for b in (0, 3)]
-        for sid in ids:
-            write_sample(layout, split, sid, _views(rng), rng.normal(size=(16384, 3)) * 0.1, *_skeleton(rng))
-        write_samples_record(layout, tree, {"split": split, "samples": ids, "source": "test", "branch_count": 2})
-    merge(root)
-    return layout
 
 
 @pytest.fixture(scope="module")
@@ -191,19 +153,19 @@ def test_written_dataset_is_valid(base):
 def test_write_sample_refuses_bad_arrays(tmp_path):
     layout = DatasetLayout(tmp_path, "branches")
     rng = np.random.default_rng(1)
-    views, complete, skeleton = _views(rng), rng.normal(size=(16384, 3)), _skeleton(rng)
+    views, complete, skeleton = random_views(rng), rng.normal(size=(16384, 3)), random_skeleton(rng)
     with pytest.raises(ValueError, match="complete"):
         write_sample(layout, "train", "t_b000", views, complete[:100], *skeleton)
     with pytest.raises(ValueError, match="unit"):
         write_sample(layout, "train", "t_b000", views, complete, skeleton[0], skeleton[1], skeleton[2] * 2)
-    bad = [(np.full((3, 3), np.nan), _labels(rng, 3))]
+    bad = [(np.full((3, 3), np.nan), random_labels(rng, 3))]
     with pytest.raises(ValueError, match="non-finite"):
         write_sample(layout, "train", "t_b000", bad, complete, *skeleton)
     with pytest.raises(ValueError, match="missing ghost"):
         write_sample(layout, "train", "t_b000", [(np.zeros((2, 3)), {"branch_id": [0, 0], "station_id": [0, 0]})],
                      complete, *skeleton)
     with pytest.raises(ValueError, match="station_id"):
-        labels = _labels(rng, 2) | {"station_id": np.array([0, 300])}
+        labels = random_labels(rng, 2) | {"station_id": np.array([0, 300])}
         write_sample(layout, "train", "t_b000", [(np.zeros((2, 3)), labels)], complete, *skeleton)
     assert not (tmp_path / "train").exists()  # nothing written before validation
 
@@ -318,7 +280,7 @@ def test_check_nan_in_partial(copy):
     points = np.zeros((4, 3))
     points[2, 1] = np.nan
     rng = np.random.default_rng(2)
-    labels = {k: v.astype(np.int32 if k == "branch_id" else np.uint8) for k, v in _labels(rng, 4).items()}
+    labels = {k: v.astype(np.int32 if k == "branch_id" else np.uint8) for k, v in random_labels(rng, 4).items()}
     write_pcd(_partial(copy, sid), points, labels)
     problems = check_dataset(copy)
     assert _names(problems, f"train/partial/{TAX}/{sid}/00.pcd: 1 point has non-finite coordinates")
