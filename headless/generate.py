@@ -19,6 +19,7 @@ if str(REPOSITORY_ROOT) not in sys.path:  # inside Blender the project is not in
     sys.path.insert(0, str(REPOSITORY_ROOT))
 
 from real2sim.config import BuildConfig  # noqa: E402
+from real2sim.dataset import SAMPLES_RECORD, TREE_RECORD  # noqa: E402
 from real2sim.dataset_config import PRESETS  # noqa: E402
 from real2sim.radius_rules import RADIUS_RULES  # noqa: E402
 from real2sim.scanner import PROFILES  # noqa: E402
@@ -145,7 +146,7 @@ def run(arguments: list[str]) -> int:
     todo = [job for job in jobs
             if not (dataset_run.is_finished(job) if dataset_run else is_finished(args.out, job, config))]
     if args.workers > 1 and len(todo) > 1:
-        record = "samples.json" if dataset_run is not None else "tree.json"
+        record = SAMPLES_RECORD if dataset_run is not None else TREE_RECORD
         status = _run_workers(args, arguments, len(jobs), len(jobs) - len(todo), record)
     else:
         status = _run_here(args, config, dataset_run, len(jobs), todo)

@@ -17,6 +17,7 @@ import real2sim
 from headless.build_tree import build_tree, remove_tree
 from real2sim.atomic import atomic_write_bytes
 from real2sim.config import BuildConfig
+from real2sim.dataset import TREE_RECORD
 from real2sim.ground_truth import BranchGroundTruth, branch_ground_truth
 from real2sim.io_mesh import write_ply_mesh
 from real2sim.io_points import write_pcd
@@ -24,7 +25,6 @@ from real2sim.polyline import arc_length_m
 from real2sim.qsm_native import native_csv_text, write_native_csv
 from real2sim.skeleton import SkeletalSpheres
 
-TREE_RECORD = "tree.json"  # written last: its presence marks a finished tree
 
 
 @dataclass(frozen=True)

@@ -2,6 +2,8 @@
 
     python -m real2sim.dataset check DIR    validate DIR; list every problem and exit 1 if any
     python -m real2sim.dataset merge DIR    write manifest.json and <name>.json from trees/*/samples.json, then check
+    python -m real2sim.dataset join OUT FIRST OTHER... [--into SPLIT]
+                                            one dataset of several (real2sim.dataset_join), then check
 
 Layout (PCN-compatible, so PoinTr-family loaders read it)::
 
@@ -52,6 +54,8 @@ __all__ = [
     "pcn_index",
     "merge",
     "RAY_ENGINE_RECORD",
+    "SAMPLES_RECORD",
+    "TREE_RECORD",
     "check_dataset",
     "summary_line",
     "main",
@@ -70,6 +74,7 @@ SKELETON_SHAPES = {"centers": (SKELETON_POINTS, 3), "radii": (SKELETON_POINTS,),
 MANIFEST_FILE = "manifest.json"
 PLAN_FILE = "dataset.json"
 SAMPLES_RECORD = "samples.json"
+TREE_RECORD = "tree.json"  # a tree's build record; headless.tree_job writes it last, so it marks a finished build
 # A tree's samples.json names the ray caster that scanned it: one dataset is scanned by one engine.
 RAY_ENGINE_RECORD = "ray_engine"
 _RESERVED_NAMES = ("manifest", "dataset")  # <name>.json must not overwrite manifest.json or the plan
@@ -940,20 +945,44 @@ def check_dataset(root) -> list[str]:
 
 # --------------------------------------------------------------------------- command line
 
+def _join_arguments(commands) -> None:
+    from .dataset_join import JOIN_SPLITS
+
+    join = commands.add_parser("join", help="join datasets into a new folder: FIRST keeps its splits, the OTHERs' "
+                                            "trees (ids prefixed with their dataset name) go to --into")
+    join.add_argument("dir", type=Path, metavar="OUT", help="the joined dataset's folder (new, or a stopped join's)")
+    join.add_argument("first", type=Path, help="the dataset whose ids and splits are kept")
+    join.add_argument("others", type=Path, nargs="+", metavar="OTHER", help="datasets whose trees are added")
+    join.add_argument("--into", choices=JOIN_SPLITS, default="train",
+                      help="split of the OTHERs' trees (default train; own: keep their splits)")
+    join.add_argument("--name", help="the joined dataset's name, for its PCN index <name>.json (default: OUT's name)")
+    join.add_argument("--copy", action="store_true", help="copy the files instead of hard-linking them")
+    join.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
 def main(argv: list[str] | None = None) -> int:
-    """``check DIR`` or ``merge DIR``: print the summary and return 0, or print the problems and return 1."""
+    """``check DIR``, ``merge DIR`` or ``join OUT FIRST OTHER...``: print the summary and return 0, else the
+    problems and 1."""
     parser = argparse.ArgumentParser(prog="python -m real2sim.dataset", description=__doc__.split("\n")[0])
     commands = parser.add_subparsers(dest="command", required=True)
     commands.add_parser("check", help="validate a dataset folder").add_argument("dir", type=Path)
     commands.add_parser("merge", help="write manifest.json and the PCN index from trees/*/samples.json, "
                                       "then check").add_argument("dir", type=Path)
+    _join_arguments(commands)
     args = parser.parse_args(argv)
-    if args.command == "merge":
-        try:
+    try:
+        if args.command == "merge":
             merge(args.dir)
-        except (DatasetError, OSError) as exc:
-            print(f"merge failed: {exc}", file=sys.stderr)
-            return 1
+        elif args.command == "join":
+            from .dataset_join import join_datasets
+
+            manifest = join_datasets(args.dir, args.first, args.others, into=args.into, name=args.name,
+                                     copy=args.copy, progress=not args.no_progress)
+            print(summary_line(manifest))  # join_datasets has checked OUT
+            return 0
+    except (DatasetError, OSError, ValueError) as exc:
+        print(f"{args.command} failed: {exc}", file=sys.stderr)
+        return 1
     problems = check_dataset(args.dir)
     if problems:
         for problem in problems:

@@ -29,7 +29,7 @@ import numpy as np
 
 from onnx_export.runtime import MIRRORS, BranchCompleter, CompletionReading
 from real2sim.atomic import atomic_write_bytes
-from real2sim.dataset import read_layout
+from real2sim.dataset import TREE_RECORD, read_layout
 from real2sim.io_points import read_points
 from real2sim.progress import progress_bar
 from real2sim.pruning import PruningRules, prune
@@ -213,7 +213,7 @@ def test_branches(dataset: Path, options: TraitOptions, split: str = "test",
         if tree_patterns and not any(fnmatch.fnmatchcase(tree["tree_id"], p) for p in tree_patterns):
             continue
         folder = dataset / "trees" / tree["tree_id"]
-        record = json.loads((folder / "tree.json").read_text())
+        record = json.loads((folder / TREE_RECORD).read_text())
         trunk = read_qsm(folder / "skeletal_spheres.csv")[0].trunk
         origins = {f"{tree['tree_id']}_b{b['branch_id']:03d}": b for b in record["branches"]}
         for sample_id in tree["samples"]:
