@@ -93,12 +93,9 @@ def measure_object(obj: bpy.types.Object, scene: bpy.types.Scene, options, scan_
         trunk = traits.trunk_axis_of(inputs.pop("trunk_points_m", None), inputs.pop("trunk_axis_m", None),
                                      inputs.pop("trunk_radii_m", None), options)
         mirrored = [] if predicted_skeleton else mirrored_completions(cloud)  # the mirrors have no skeleton curve
-        measured = traits.measure_readings([inputs.pop("points_m"), *mirrored], "mirrored completions", **inputs,
-                                           trunk_axis_m=trunk, options=options)
         skeletons = completed_skeletons(cloud, radii_from_scan_only=True) if reading.diameter_from_skeleton else []
-        diameters = [traits.skeleton_diameter_mm(centres, radii, trunk, reading.skeleton_diameter_window_m)
-                     for centres, radii in skeletons]
-        return traits.with_skeleton_diameter(measured, diameters, "mirrored completions")
+        return traits.measure_completion([inputs.pop("points_m"), *mirrored], skeletons,
+                                         reading.skeleton_diameter_window_m, trunk, options=options, **inputs)
 
     scan = scan_of(obj)
     if scan is None:

@@ -59,6 +59,7 @@ __all__ = [
     "density_filter",
     "measure_branch",
     "median_traits",
+    "measure_completion",
     "scan_diameter_if_thick",
     "skeleton_diameter_mm",
     "with_skeleton_diameter",
@@ -67,6 +68,9 @@ __all__ = [
     "trunk_diameter_mm",
     "ids_from_path",
     "write_traits_csv",
+    "add_branch_cloud_arguments",
+    "branch_cloud_inputs",
+    "branch_points",
     "main",
 ]
 
@@ -954,6 +958,20 @@ def measure_readings(clouds_m, source: str = "readings", **measure_inputs) -> Br
     return readings[0] if len(readings) == 1 else median_traits(readings, source)
 
 
+def measure_completion(clouds_m, skeletons, window_m: tuple[float, float], trunk: TrunkAxis | None,
+                       source: str = "mirrored completions", **measure_inputs) -> BranchTraits:
+    """measure_readings of one branch's clouds (N_i, 3) m along trunk; the diameter its skeletons' where they read one.
+
+    skeletons: (centres (S, 3), radii (S,)) metres per completion, [] for none (a scan, or a
+    model whose radii are not the scan's circles); each reads skeleton_diameter_mm over window_m
+    beyond the trunk's surface, and with_skeleton_diameter takes their median. This is how the
+    Blender extension and ``python -m onnx_export.complete`` read a completed branch.
+    """
+    measured = measure_readings(clouds_m, source, trunk_axis_m=trunk, **measure_inputs)
+    diameters = [skeleton_diameter_mm(centres, radii, trunk, window_m) for centres, radii in skeletons]
+    return with_skeleton_diameter(measured, diameters, source)
+
+
 def _end_along(points: np.ndarray, start: np.ndarray, direction: np.ndarray, reach_m: float) -> np.ndarray:
     """The farthest point's projection beyond start (3,) along unit direction, among points within reach of that ray."""
     rel = points - start
@@ -1076,7 +1094,7 @@ def _trunk_from_args(args) -> TrunkAxis | None:
     return None
 
 
-def _branch_points(path: Path, branch_id: str, tree_json: Path | None,
+def branch_points(path: Path, branch_id: str, tree_json: Path | None,
                    origins: dict[str, np.ndarray]) -> np.ndarray | str:
     """A branch cloud in the trunk's frame (shifted by its tree.json origin when given), or why it cannot be read."""
     from .io_points import PointCloudFormatError, read_points
@@ -1096,7 +1114,7 @@ def _measure_cli_branch(path: Path, completed: Path | None, branch_id: str, args
                         options: TraitOptions) -> dict:
     """One CSV row's traits and notes: the scan's, with its completion's where the scan cannot measure."""
     junction = origins.get(branch_id)
-    scan = _branch_points(path, branch_id, args.tree_json, origins)
+    scan = branch_points(path, branch_id, args.tree_json, origins)
     if isinstance(scan, str):
         return {"notes": scan}
     traits = measure_branch(scan, trunk_axis_m=trunk_axis, junction_m=junction, options=options)
@@ -1104,7 +1122,7 @@ def _measure_cli_branch(path: Path, completed: Path | None, branch_id: str, args
         return traits.row()
 
     def measure_completion() -> BranchTraits:
-        points = _branch_points(completed, branch_id, args.tree_json, origins)
+        points = branch_points(completed, branch_id, args.tree_json, origins)
         if isinstance(points, str):
             return _cannot(BranchTraits(), points)
         return measure_branch(points, trunk_axis_m=trunk_axis, junction_m=junction, options=options)
@@ -1112,27 +1130,37 @@ def _measure_cli_branch(path: Path, completed: Path | None, branch_id: str, args
     return scan_first(traits, measure_completion).row()
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Measure each cloud and write one CSV row per cloud; returns 0, or 1 on a bad argument or file."""
-    parser = argparse.ArgumentParser(prog="python -m real2sim.traits", description=__doc__.split("\n")[0])
+def add_branch_cloud_arguments(parser: argparse.ArgumentParser) -> None:
+    """The arguments of the trait CLIs (this one and ``python -m onnx_export.complete``): clouds, trunk, frame, out."""
     parser.add_argument("clouds", nargs="+", type=Path, help="branch point clouds (.pcd/.ply/.las/.xyz), metres, z up")
     trunk = parser.add_mutually_exclusive_group()
     trunk.add_argument("--trunk", type=Path, help="trunk point cloud, same frame as the branches (after --tree-json)")
     trunk.add_argument("--trunk-spheres", type=Path, help="a QSM file whose trunk axis (centres, radii) is used")
     parser.add_argument("--tree-json", type=Path, help="tree.json: shift each branch-local cloud by its branch's origin_m")
     parser.add_argument("--ids", help="comma-separated tree_id:branch_id per cloud (default: from the file names)")
+    parser.add_argument("--out", type=Path, required=True, help="CSV to write")
+    parser.add_argument("--diameter-method", choices=DIAMETER_METHODS, default=TraitOptions.diameter_method)
+
+
+def branch_cloud_inputs(args: argparse.Namespace) -> tuple[list[tuple[str, str]], TrunkAxis | None, dict]:
+    """(tree_id, branch_id) per cloud, the trunk axis (or None) and {branch_id: origin (3,) m} of the parsed
+    add_branch_cloud_arguments; OSError or ValueError naming the file or argument at fault."""
+    ids = _parse_ids(args.ids, len(args.clouds)) if args.ids else [ids_from_path(p) for p in args.clouds]
+    return ids, _trunk_from_args(args), _origins(args.tree_json)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Measure each cloud and write one CSV row per cloud; returns 0, or 1 on a bad argument or file."""
+    parser = argparse.ArgumentParser(prog="python -m real2sim.traits", description=__doc__.split("\n")[0])
+    add_branch_cloud_arguments(parser)
     parser.add_argument("--completed", nargs="+", type=Path,
                         help="scan first: each cloud's completion, in the same order and frame; a trait the scan "
                              "cannot measure is taken from its completion (the notes say which)")
-    parser.add_argument("--out", type=Path, required=True, help="CSV to write")
-    parser.add_argument("--diameter-method", choices=DIAMETER_METHODS, default=TraitOptions.diameter_method)
     args = parser.parse_args(argv)
     try:
         if args.completed is not None and len(args.completed) != len(args.clouds):
             raise ValueError(f"--completed names {len(args.completed)} clouds but {len(args.clouds)} scans were given")
-        ids = _parse_ids(args.ids, len(args.clouds)) if args.ids else [ids_from_path(p) for p in args.clouds]
-        trunk_axis = _trunk_from_args(args)
-        origins = _origins(args.tree_json)
+        ids, trunk_axis, origins = branch_cloud_inputs(args)
     except (OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
