@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 
 import numpy as np
@@ -58,3 +59,32 @@ def test_on_trees_it_never_saw_the_bundled_model_reads_diameters_closer_than_the
     assert len(truth) >= 60
     scan_error, model_error = np.abs(scan - truth).mean(), np.abs(model - truth).mean()
     assert model_error < min(0.8 * scan_error, 2.0), (model_error, scan_error)  # 1.18 mm against 2.35 (113 views)
+
+
+def test_the_complete_command_reads_a_dataset_tree_as_the_report_does(report, bundled, tmp_path):
+    """python -m onnx_export.complete on one tree's scans (branch-local, placed by tree.json on the QSM's trunk)."""
+    from onnx_export.complete import main
+    from training.sim2real_report import load_report_config, skeleton_diameters_mm, test_branches
+
+    config, reading = load_report_config("tiny"), CompletionReading()
+    branches = test_branches(report / "data" / "fb", config.traits, "all")
+    branches = [b for b in branches if b.tree_id == branches[0].tree_id][:4]
+    tree = report / "data" / "fb" / "trees" / branches[0].tree_id
+    out = tmp_path / "traits.csv"
+    assert main([*(str(b.partial_paths[0]) for b in branches), "--tree-json", str(tree / "tree.json"),
+                 "--trunk-spheres", str(tree / "skeletal_spheres.csv"), "--out", str(out), "--threads", "2",
+                 "--no-progress"]) == 0
+    with open(out, newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["tree_id"], r["branch_id"]) for r in rows] == [(b.tree_id, str(b.branch_id)) for b in branches]
+    read = 0
+    for branch, row in zip(branches, rows):
+        partial = read_points(branch.partial_paths[0])
+        completions = bundled.complete_mirrored(partial, mirrors=reading.mirrors)
+        skeletons = [d for d in skeleton_diameters_mm(bundled, completions, [branch] * len(completions), reading)
+                     if d is not None]
+        if skeletons:  # the report's reading, in the branch-local frame; the command's is on the trunk
+            read += 1
+            assert float(row["diameter_mm"]) == pytest.approx(float(np.median(skeletons)), abs=0.01)
+            assert "2 x the median skeleton radius" in row["notes"]
+    assert read >= 3
