@@ -3,8 +3,9 @@
     python -m training.sim2real_report [--budget tiny|full|FILE.toml] [--out reports/NAME]
 
 Builds the FB (tall-spindle) and NB (Nozeran) datasets when missing, trains (or resumes, or
-reuses) one model per row, exports each to ONNX and completes every view of every held-out
-FB test branch, and its x / y mirrors, with the torch-free runtime, then measures the traits of
+reuses) one model per row, exports each to ONNX (the BUNDLED rows read the model the package
+ships instead) and completes every view of every held-out FB test branch, and its x / y
+mirrors, with the torch-free runtime, then measures the traits of
 the raw, completed (the median over the mirrors) and ground-truth clouds (and, per model, the
 scan with the completion filling what the scan cannot measure) and scores them, and the pruning
 decisions they lead to, against the truth (real2sim.reference_traits). Every step keeps its
@@ -27,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from onnx_export.runtime import MIRRORS, BranchCompleter, CompletionReading
+from onnx_export.runtime import MIRRORS, BranchCompleter, CompletionReading, default_model_path
 from real2sim.atomic import atomic_write_bytes
 from real2sim.dataset import TREE_RECORD, read_layout
 from real2sim.io_points import read_points
@@ -87,7 +88,7 @@ class Row:
     name: str
     cloud: str  # "partial", "complete", "model" or "scan-first" (the scan, a model's completion where it cannot)
     variant: str | None = None
-    trained_on: str | None = None  # "fb" or "nb"
+    trained_on: str | None = None  # "fb" or "nb"; a model row trained on neither is BUNDLED
     completes: str | None = None  # scan-first: the model row whose measurements fill the scan's gaps
 
     @property
@@ -102,10 +103,14 @@ MODEL_ROWS = (
     Row("Joint-GS-FB", "model", "joint-gs", "fb"),
     Row("Joint-GSV-FB", "model", "joint-gsv", "fb"),
 )
+# The model the package ships (onnx_export.runtime.default_model_path; docs/onnx.md), trained before on other
+# generated trees: the row a user's completion reads as, next to the rows the budget trains.
+BUNDLED = Row("Bundled model", "model")
 # Measured on validation (docs/training.md): at the `small` budget a completion measures the views its
 # scan cannot about as well as the scan measures the others, but worse where the scan can.
-SCAN_FIRST_ROWS = tuple(Row(f"{row.name}, scan first", "scan-first", completes=row.name) for row in MODEL_ROWS)
-ROWS = (BASELINE, *MODEL_ROWS, *SCAN_FIRST_ROWS, Row("Ground truth (complete)", "complete"))
+SCAN_FIRST_ROWS = tuple(Row(f"{row.name}, scan first", "scan-first", completes=row.name)
+                        for row in (*MODEL_ROWS, BUNDLED))
+ROWS = (BASELINE, *MODEL_ROWS, BUNDLED, *SCAN_FIRST_ROWS, Row("Ground truth (complete)", "complete"))
 ALL_SPLITS = "all"  # test_branches: every split of a dataset at once
 GENERATORS = {"fb": "tall-spindle", "nb": "nozeran"}
 
@@ -159,6 +164,15 @@ def ensure_dataset(kind: str, folder: Path, data: DataBudget) -> Path:
     if result.returncode != 0:
         raise RuntimeError(f"generating the {kind.upper()} dataset failed (exit {result.returncode}): {' '.join(command)}")
     return folder
+
+
+def bundled_model() -> Path:
+    """The .onnx file of the BUNDLED row; FileNotFoundError naming it when this install lacks it."""
+    path = default_model_path()
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: the bundled model is missing, so the report's {BUNDLED.name!r} row cannot be "
+                           f"read (reinstall the package, or restore the file from the repository)")
+    return path
 
 
 def ensure_model(row: Row, data_folder: Path, run_folder: Path, models: ModelBudget) -> Path:
@@ -525,7 +539,8 @@ def report_markdown(config: ReportConfig, scores: list[RowScore], branches: list
 Command: `{command}` ({seconds / 60:.1f} min). Budget file: `{config.source}`.
 
 Test set: {len(branches)} branches of {len(trees)} held-out FB tree(s) ({', '.join(trees)}), {config.data.views} views each,
-split by tree; models use training config `{config.models.config}` for {config.models.epochs} stage-2 epochs.
+split by tree; models use training config `{config.models.config}` for {config.models.epochs} stage-2 epochs, but for
+the "{BUNDLED.name}" rows: the model the package ships, trained before on other generated trees (docs/onnx.md).
 Trees: {config.data.fb_trees} FB (tall-spindle), {config.data.nb_trees} NB (Nozeran model); preset {config.data.preset}.
 
 {markdown_table(scores)}
@@ -557,7 +572,8 @@ def run_report(config: ReportConfig, out: Path, fb_data: Path | None = None, nb_
     data = {"fb": fb_data or ensure_dataset("fb", out / "data" / "fb", config.data),
             "nb": nb_data or ensure_dataset("nb", out / "data" / "nb", config.data)}
     models = {row.name: ensure_model(row, data[row.trained_on], out / "models" / row.slug, config.models)
-              for row in ROWS if row.cloud == "model"}
+              for row in ROWS if row.cloud == "model" and row.trained_on}
+    models[BUNDLED.name] = bundled_model()
     branches = test_branches(data["fb"], config.traits)
     views = len(branches[0].partial_paths)
     truth = true_decisions(branches, config.pruning)
@@ -604,7 +620,8 @@ def main(argv: list[str] | None = None) -> int:
         for given in (args.fb_data, args.nb_data):
             if given is not None and not (given / "manifest.json").is_file():
                 raise ReportConfigError(f"{given}: not a finished dataset (no manifest.json)")
-    except ReportConfigError as error:
+        bundled_model()  # before hours of training, not after
+    except (ReportConfigError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
     from training.config import ConfigError

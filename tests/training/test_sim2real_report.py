@@ -35,6 +35,17 @@ def test_every_row_and_column_is_there_with_finite_numbers(report):
     assert all(row.name in markdown for row in ROWS) and "CD-l1 x 1000" in markdown
 
 
+def test_the_bundled_rows_read_the_shipped_model_and_its_diameters_beat_the_scans(report):
+    """The tiny budget's own models prove the loop; the shipped model, trained on other trees, reads better."""
+    from training.sim2real_report import BASELINE, BUNDLED
+
+    summary = _summary(report)
+    assert not (report / "models" / BUNDLED.slug).exists()  # nothing trained for it
+    scan, bundled = summary[BASELINE.name], summary[f"{BUNDLED.name}, scan first"]
+    assert float(bundled["diameter_mae_mm"]) < 0.6 * float(scan["diameter_mae_mm"])  # measured 1.52 against 3.50
+    assert float(bundled["cut_recall"]) >= float(scan["cut_recall"])  # 0.75 against 0.25
+
+
 def test_the_ground_truth_row_is_the_characterizers_floor(report):
     truth = _summary(report)["Ground truth (complete)"]
     assert float(truth["diameter_mae_mm"]) <= 0.5
@@ -83,6 +94,8 @@ def test_scan_first_rows_keep_the_scan_and_fill_in_from_their_model(report):
         for case, measured in mine.items():
             for trait in ("diameter_mm", "crotch_angle_deg", "length_cm"):
                 expected = scan[case][trait] or model[case][trait]  # "" where unmeasured
+                if trait == "diameter_mm" and "skeleton radius" in model[case]["notes"]:
+                    expected = model[case][trait]  # a skeleton's diameter reads closer than a scan's
                 assert measured[trait] == expected, (row.name, case, trait)
         for trait in ("diameter", "angle"):
             assert float(summary[row.name][f"{trait}_measured_percent"]) >= max(
@@ -101,9 +114,18 @@ def test_a_rerun_reuses_data_and_models(report, capfd):
         ensure_dataset(kind, report / "data" / kind, config.data)
         assert "(0 built" in capfd.readouterr().out
     for row in ROWS:
-        if row.cloud == "model":
+        if row.cloud == "model" and row.trained_on:  # the bundled row trains nothing
             ensure_model(row, report / "data" / row.trained_on, report / "models" / row.slug, config.models)
     assert [p.stat().st_mtime_ns for p in checkpoints + [p.with_name("model.onnx") for p in checkpoints]] == stamps
+
+
+def test_a_missing_bundled_model_is_refused_before_anything_is_built(tmp_path, capsys, monkeypatch):
+    import training.sim2real_report as report_module
+
+    monkeypatch.setattr(report_module, "default_model_path", lambda: tmp_path / "gone.onnx")
+    assert main(["--out", str(tmp_path / "out")]) == 1
+    assert f"{tmp_path / 'gone.onnx'}: the bundled model is missing" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
 
 
 def test_bad_budget_files_and_datasets_are_refused(tmp_path, capsys):
