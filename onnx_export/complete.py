@@ -1,7 +1,7 @@
 """Complete branch scans with an exported model and measure their traits, as the Blender extension does.
 
     python -m onnx_export.complete SCANS... --out traits.csv [--trunk TRUNK | --trunk-spheres QSM]
-        [--tree-json TREE_JSON] [--model MODEL] [--completions DIR] [--no-scan-first] [--workers N]
+        [--tree-json TREE_JSON] [--model MODEL] [--completions DIR] [--no-scan-first] [--workers N] [--resume]
 
 For each partial branch scan (metres, z up; the clouds and trunk options of ``python -m
 real2sim.traits``): the model (by default the bundled one) completes it under the
@@ -22,13 +22,15 @@ also writes each scan's completion (``<tree>_b<branch>_completed.ply``, the unmi
 points; the scan's file name where the ids are not known) and skeleton (``..._skeleton.ply``,
 centres with a ``radius`` property), in the scans' frame. A scan that cannot be read or
 completed gets a row saying why; the model is checked before any scan is read. Completion runs
-in this process; ``--workers N`` measures the traits, most of the time, in N processes.
+in this process; ``--workers N`` measures the traits, most of the time, in N processes. The
+table is rewritten (atomically) as scans finish, and ``--resume`` continues a stopped run.
 numpy + onnxruntime + real2sim only.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import multiprocessing
 import sys
 from concurrent.futures import ProcessPoolExecutor
@@ -127,13 +129,33 @@ def _completed(path: Path, branch_id: str, tree_json: Path | None, origins: dict
         return f"cannot be completed: {error}"
 
 
-def _rows(args, completer: BranchCompleter, ids: list, how: _Reading, pool) -> list[dict]:
-    """A CSV row per scan, in the scans' order: completed here, measured in the pool's processes (or here)."""
+def _finished_rows(out: Path, ids: list[tuple[str, str]]) -> list[dict]:
+    """The rows of an earlier run's table at ``out`` (for --resume), checked to be of the first scans given."""
+    if not out.is_file():
+        return []
+    with open(out, newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    if len(rows) > len(ids):
+        raise ValueError(f"{out}: holds {len(rows)} rows, more than the {len(ids)} scans given: not this run's table")
+    for k, row in enumerate(rows):
+        if (row.get("tree_id"), row.get("branch_id")) != ids[k]:
+            raise ValueError(f"{out}: row {k + 1} is {row.get('tree_id')}:{row.get('branch_id')}, but scan {k + 1} "
+                             f"is {ids[k][0]}:{ids[k][1]}; give the scans in the first run's order, or drop --resume")
+    return rows
+
+
+def _rows(args, completer: BranchCompleter, ids: list, how: _Reading, pool, rows: list[dict]) -> list[dict]:
+    """A CSV row per scan, in the scans' order: completed here, measured in the pool's processes (or here).
+
+    rows: the finished rows of the first scans (--resume). The table is written after every chunk
+    of scans, so a stopped run keeps what it measured.
+    """
     scans = list(zip(args.clouds, ids, _completion_stems(args.clouds, ids)))
     chunk = max(1, 2 * args.workers)  # completions held in memory at once: a few MB a scan
-    rows, bar = [], progress_bar(len(scans), "complete", disable=args.no_progress, unit="scan")
+    bar = progress_bar(len(scans), "complete", disable=args.no_progress, unit="scan")
+    bar.update(len(rows))
     try:
-        for first in range(0, len(scans), chunk):
+        for first in range(len(rows), len(scans), chunk):
             part, jobs, notes = scans[first:first + chunk], [], {}
             for k, (path, (_, branch_id), stem) in enumerate(part):
                 found = _completed(path, branch_id, args.tree_json, how.origins, completer, how.reading.mirrors)
@@ -147,6 +169,7 @@ def _rows(args, completer: BranchCompleter, ids: list, how: _Reading, pool) -> l
             measured = iter(pool.map(_measure, jobs) if pool is not None else map(_measure, jobs))
             for k, (_, (tree_id, branch_id), _) in enumerate(part):
                 rows.append({"tree_id": tree_id, "branch_id": branch_id, **(notes[k] if k in notes else next(measured))})
+            write_traits_csv(args.out, rows)
             bar.update(len(part))
     finally:
         bar.close()
@@ -165,6 +188,9 @@ def main(argv: list[str] | None = None) -> int:
                              f"branch the completion reads {CompletionReading.scan_diameter_from_mm:g} mm or more)")
     parser.add_argument("--threads", type=int, help="onnxruntime threads (default: all cores)")
     parser.add_argument("--workers", type=int, default=1, help="processes measuring traits (default 1)")
+    parser.add_argument("--resume", action="store_true",
+                        help="keep the rows already in --out (a stopped run's, same scans in the same order) and "
+                             "measure the rest")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     if args.workers < 1:
@@ -176,6 +202,7 @@ def main(argv: list[str] | None = None) -> int:
                                     " (this install has no bundled model: give --model)"))
         completer = BranchCompleter(model, threads=args.threads)
         ids, trunk, origins = branch_cloud_inputs(args)
+        finished = _finished_rows(args.out, ids) if args.resume else []  # another table is refused here
         if args.completions is not None:
             args.completions.mkdir(parents=True, exist_ok=True)
     except (OSError, ValueError, ModelCompatibilityError) as error:
@@ -187,11 +214,10 @@ def main(argv: list[str] | None = None) -> int:
     pool = ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn")) \
         if args.workers > 1 else None
     try:
-        rows = _rows(args, completer, ids, how, pool)
+        rows = _rows(args, completer, ids, how, pool, finished)
     finally:
         if pool is not None:
             pool.shutdown()
-    write_traits_csv(args.out, rows)
     print(f"{len(rows)} rows -> {args.out} ({completer.path.name}, {completer.variant})")
     return 0
 

@@ -121,3 +121,16 @@ def test_without_scan_first_the_completion_gives_the_traits_and_the_skeleton_the
     assert completion["diameter_mm"] == scan_first["diameter_mm"]  # the skeleton's either way
     assert completion["crotch_angle_deg"] != scan_first["crotch_angle_deg"]  # the completions' median, not the scan's
     assert abs(float(completion["crotch_angle_deg"]) - CROTCH_ANGLE_DEG) < 3.0
+
+
+def test_a_stopped_run_resumes_after_its_finished_rows(completed, scene, tmp_path, capsys):
+    whole = completed[0].read_text().splitlines(keepends=True)
+    stopped = tmp_path / "traits.csv"
+    stopped.write_text("".join(whole[:2]))  # the header and the first scan's row, as a stopped run leaves them
+    assert _run(scene, stopped, "--resume", "--completions", str(tmp_path / "completions")) == 0
+    assert stopped.read_bytes() == completed[0].read_bytes()
+    assert not (tmp_path / "completions" / "t0_b001_completed.ply").exists()  # its scan was not completed again
+    other = tmp_path / "other.csv"
+    other.write_text(whole[0] + whole[1].replace("t0,1,", "t9,1,", 1))
+    assert _run(scene, other, "--resume") == 1
+    assert f"{other}: row 1 is t9:1, but scan 1 is t0:1" in capsys.readouterr().err
