@@ -26,7 +26,6 @@ from real2sim.qsm_native import native_csv_text, write_native_csv
 from real2sim.skeleton import SkeletalSpheres
 
 
-
 @dataclass(frozen=True)
 class TreeJob:
     """What to build: the spheres, where they came from, and extra sphere sets to keep beside them."""

@@ -1095,7 +1095,7 @@ def _trunk_from_args(args) -> TrunkAxis | None:
 
 
 def branch_points(path: Path, branch_id: str, tree_json: Path | None,
-                   origins: dict[str, np.ndarray]) -> np.ndarray | str:
+                  origins: dict[str, np.ndarray]) -> np.ndarray | str:
     """A branch cloud in the trunk's frame (shifted by its tree.json origin when given), or why it cannot be read."""
     from .io_points import PointCloudFormatError, read_points
 
@@ -1121,13 +1121,13 @@ def _measure_cli_branch(path: Path, completed: Path | None, branch_id: str, args
     if completed is None:
         return traits.row()
 
-    def measure_completion() -> BranchTraits:
+    def measure_completed_cloud() -> BranchTraits:
         points = branch_points(completed, branch_id, args.tree_json, origins)
         if isinstance(points, str):
             return _cannot(BranchTraits(), points)
         return measure_branch(points, trunk_axis_m=trunk_axis, junction_m=junction, options=options)
 
-    return scan_first(traits, measure_completion).row()
+    return scan_first(traits, measure_completed_cloud).row()
 
 
 def add_branch_cloud_arguments(parser: argparse.ArgumentParser) -> None:

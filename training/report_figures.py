@@ -104,7 +104,7 @@ def draw_pruning_map(ax, trunk_centres_m: np.ndarray, trunk_radii_m: np.ndarray,
 
 
 def pruning_map(branches: list, measurements: dict, decisions: dict, truth: dict, folder: Path,
-                rows: tuple[str, ...] = ("Baseline (raw partial)", "Joint-GSV-FB", "Bundled model, scan first")) -> Path:
+                rows: tuple[str, ...] = ("Baseline (raw partial)", "Joint-GSV-FB")) -> Path:
     """The paper's Figure 5 for the first test tree, view 0: truth, then each named row; writes pruning_map.png."""
     plt = _pyplot()
     tree_id = branches[0].tree_id

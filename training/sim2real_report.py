@@ -170,8 +170,8 @@ def bundled_model() -> Path:
     """The .onnx file of the BUNDLED row; FileNotFoundError naming it when this install lacks it."""
     path = default_model_path()
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: the bundled model is missing, so the report's {BUNDLED.name!r} row cannot be "
-                           f"read (reinstall the package, or restore the file from the repository)")
+        raise FileNotFoundError(f"{path}: the bundled model is missing, so the report's {BUNDLED.name!r} rows "
+                                f"cannot be read (reinstall the package, or restore the file from the repository)")
     return path
 
 
@@ -594,7 +594,9 @@ def run_report(config: ReportConfig, out: Path, fb_data: Path | None = None, nb_
         "diameter errors": error_histograms(own_clouds, "diameter_mm", "diameter error (mm)", figures_dir),
         "crotch angle errors": error_histograms(own_clouds, "crotch_angle_deg", "crotch angle error (deg)",
                                                 figures_dir),
-        "pruning map": pruning_map(branches, measurements, decisions, truth, figures_dir),
+        # The scan, the paper's model, and the bundled model read as a user reads it (scan first).
+        "pruning map": pruning_map(branches, measurements, decisions, truth, figures_dir,
+                                   rows=(BASELINE.name, MODEL_ROWS[-1].name, SCAN_FIRST_ROWS[-1].name)),
     }
     figures = {title: str(path.relative_to(out)) for title, path in figures.items()}
     all_rows = [r for row in ROWS for r in branch_rows(measurements[row.name], decisions[row.name], truth)]
