@@ -78,8 +78,12 @@ def _completion_stems(paths: list[Path], ids: list[tuple[str, str]]) -> list[str
     """A file stem per scan, unique: <tree>_b<branch> where the tree is known, else the scan's own stem."""
     stems, used = [], set()
     for path, (tree_id, branch_id) in zip(paths, ids):
-        stem = path.stem if not tree_id else f"{tree_id}_b{int(branch_id):03d}" if branch_id.isdigit() else \
-            f"{tree_id}_{branch_id}"
+        if not tree_id:
+            stem = path.stem
+        elif branch_id.isdigit():
+            stem = f"{tree_id}_b{int(branch_id):03d}"
+        else:
+            stem = f"{tree_id}_{branch_id}"
         unique, n = stem, 1
         while unique in used:  # the views of one branch, or scans of one name in several folders
             n += 1
