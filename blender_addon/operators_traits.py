@@ -100,9 +100,8 @@ def measure_object(obj: bpy.types.Object, scene: bpy.types.Scene, options, scan_
     scan = scan_of(obj)
     if scan is None:
         return measure(obj)
-    if scan_first:
-        return traits.scan_first(measure(scan), lambda: measure(obj))
-    return traits.scan_diameter_if_thick(measure(obj), lambda: measure(scan), reading.scan_diameter_from_mm)
+    return traits.scan_and_completion_traits(lambda: measure(scan), lambda: measure(obj), scan_first,
+                                             reading.scan_diameter_from_mm)
 
 
 def row_ids(obj: bpy.types.Object) -> tuple[str, str]:

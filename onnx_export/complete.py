@@ -43,7 +43,7 @@ from real2sim.cloud_units import branch_units_problem
 from real2sim.io_points import write_ply_points
 from real2sim.progress import progress_bar
 from real2sim.traits import (BranchTraits, TraitOptions, TrunkAxis, add_branch_cloud_arguments, branch_cloud_inputs,
-                             branch_points, measure_branch, measure_completion, scan_diameter_if_thick, scan_first,
+                             branch_points, measure_branch, measure_completion, scan_and_completion_traits,
                              write_traits_csv)
 
 from .runtime import (BranchCompleter, BranchCompletion, CompletionReading, InvalidPointsError,
@@ -69,9 +69,7 @@ def read_completed_branch(scan_m: np.ndarray, completions: list[BranchCompletion
         return measure_completion([c.dense for c in completions], skeletons, reading.skeleton_diameter_window_m,
                                   trunk, junction_m=junction_m, options=options)
 
-    if scan_is_first:
-        return scan_first(measure_scan(), measure_completions)
-    return scan_diameter_if_thick(measure_completions(), measure_scan, reading.scan_diameter_from_mm)
+    return scan_and_completion_traits(measure_scan, measure_completions, scan_is_first, reading.scan_diameter_from_mm)
 
 
 def _completion_stems(paths: list[Path], ids: list[tuple[str, str]]) -> list[str]:

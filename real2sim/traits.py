@@ -60,6 +60,7 @@ __all__ = [
     "measure_branch",
     "median_traits",
     "measure_completion",
+    "scan_and_completion_traits",
     "scan_diameter_if_thick",
     "skeleton_diameter_mm",
     "with_skeleton_diameter",
@@ -956,6 +957,19 @@ def measure_readings(clouds_m, source: str = "readings", **measure_inputs) -> Br
     """
     readings = [measure_branch(cloud, **measure_inputs) for cloud in clouds_m]
     return readings[0] if len(readings) == 1 else median_traits(readings, source)
+
+
+def scan_and_completion_traits(measure_scan, measure_completion, scan_is_first: bool,
+                               scan_diameter_from_mm: float) -> BranchTraits:
+    """A completed branch's traits from its scan's and its completion's readings (each () -> BranchTraits).
+
+    Scan first: scan_first(scan, completion); else the completion's, with the scan's diameter where the
+    completion reads scan_diameter_from_mm or more (scan_diameter_if_thick). The extension's Compute Traits
+    and ``python -m onnx_export.complete`` choose so.
+    """
+    if scan_is_first:
+        return scan_first(measure_scan(), measure_completion)
+    return scan_diameter_if_thick(measure_completion(), measure_scan, scan_diameter_from_mm)
 
 
 def measure_completion(clouds_m, skeletons, window_m: tuple[float, float], trunk: TrunkAxis | None,
