@@ -136,6 +136,9 @@ class REAL2SIM_PT_traits(_Real2SimPanel, bpy.types.Panel):
         row = layout.row()
         row.active = not settings.traits_scan_first  # scan first reads the scan's diameter wherever it measures one
         row.prop(settings, "completion_scan_diameter_from_mm")
+        row = layout.row()
+        row.active = settings.traits_scan_first
+        row.prop(settings, "completion_scan_first_angle_weight")
         layout.prop(settings, "completion_diameter_from_skeleton")
         layout.prop(settings, "traits_predicted_skeleton")
         layout.operator("real2sim.compute_traits", icon="DRIVER_DISTANCE")

@@ -69,7 +69,8 @@ def read_completed_branch(scan_m: np.ndarray, completions: list[BranchCompletion
         return measure_completion([c.dense for c in completions], skeletons, reading.skeleton_diameter_window_m,
                                   trunk, junction_m=junction_m, options=options)
 
-    return scan_and_completion_traits(measure_scan, measure_completions, scan_is_first, reading.scan_diameter_from_mm)
+    return scan_and_completion_traits(measure_scan, measure_completions, scan_is_first, reading.scan_diameter_from_mm,
+                                      reading.scan_first_angle_weight)
 
 
 def _completion_stems(paths: list[Path], ids: list[tuple[str, str]]) -> list[str]:

@@ -43,6 +43,7 @@ import numpy as np
 
 from real2sim.normalization import NORMALIZATION_METHOD, Normalization, normalization_from_partial
 from real2sim.sampling import resample_indices
+from real2sim.traits import SCAN_FIRST_ANGLE_WEIGHT
 
 __all__ = [
     "BranchCompleter", "BranchCompletion", "InvalidPointsError", "ModelCompatibilityError", "FORMAT_VERSION",
@@ -113,7 +114,8 @@ class BranchCompletion:
 class CompletionReading:
     """How a completed branch is measured: the median of the traits of its first ``mirrors`` of MIRRORS (1: alone);
     the diameter from the model's skeleton (``diameter_from_skeleton``), else its scan's where that median reads
-    at least ``scan_diameter_from_mm``."""
+    at least ``scan_diameter_from_mm``; scan first, the crotch angle weighted ``scan_first_angle_weight`` to the
+    completion's."""
 
     # 4 read best of 1-4 on validation at both seeds measured: 0.86x and 0.94x the scan's diameter error
     # where it measures, against 1.07x and 1.33x for the unmirrored completion (docs/training.md, session 18).
@@ -133,12 +135,17 @@ class CompletionReading:
     # the unseen trees and test too; the window was chosen on validation (docs/training.md, session 41).
     diameter_from_skeleton: bool = True
     skeleton_diameter_window_m: tuple[float, float] = (0.01, 0.11)
+    # Scan first: where the scan and the completion both read a crotch angle, the completion's weight in their
+    # mean (real2sim.traits.blended_angle); 0: the scan's angle.
+    scan_first_angle_weight: float = SCAN_FIRST_ANGLE_WEIGHT
 
     def __post_init__(self) -> None:
         if not 1 <= int(self.mirrors) <= len(MIRRORS):
             raise ValueError(f"mirrors must be 1 to {len(MIRRORS)}, got {self.mirrors}")
         if not self.scan_diameter_from_mm >= 0:
             raise ValueError(f"scan_diameter_from_mm must be 0 (never) or more, got {self.scan_diameter_from_mm}")
+        if not 0 <= self.scan_first_angle_weight <= 1:
+            raise ValueError(f"scan_first_angle_weight must be 0 to 1, got {self.scan_first_angle_weight}")
         window = tuple(self.skeleton_diameter_window_m)
         if len(window) != 2 or not 0 <= window[0] < window[1]:
             raise ValueError(f"skeleton_diameter_window_m must be two distances (m) from 0 up, the first the nearer, "

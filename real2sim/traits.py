@@ -61,6 +61,8 @@ __all__ = [
     "median_traits",
     "measure_completion",
     "scan_and_completion_traits",
+    "blended_angle",
+    "SCAN_FIRST_ANGLE_WEIGHT",
     "scan_diameter_if_thick",
     "skeleton_diameter_mm",
     "with_skeleton_diameter",
@@ -78,6 +80,11 @@ __all__ = [
 _RING = np.column_stack([np.cos(np.linspace(0, 2 * np.pi, 24, endpoint=False)),
                          np.sin(np.linspace(0, 2 * np.pi, 24, endpoint=False))])  # unit circle samples (24, 2)
 TRAITS = ("diameter_mm", "crotch_angle_deg", "length_cm", "height_cm")
+# A scan-first crotch angle, where the scan and its completion both read one, is their mean: the two
+# readings' errors are nearly independent (correlation -0.09 to 0.36), so the mean reads 0.91x, 0.89x and
+# 0.74x the scan's error on the bundled model's validation, test and 20 unseen trees (weights 0.25 and 1/3
+# read within 0.05 degrees of it on validation; docs/training.md, session 45).
+SCAN_FIRST_ANGLE_WEIGHT = 0.5
 CSV_COLUMNS = ("tree_id", "branch_id", *TRAITS, "notes")
 
 
@@ -837,19 +844,39 @@ def fill_unmeasured(primary: BranchTraits, fallback: BranchTraits, primary_name:
     return merged
 
 
-def scan_first(scan: BranchTraits, measure_completion) -> BranchTraits:
+def scan_first(scan: BranchTraits, measure_completion,
+               completion_angle_weight: float = SCAN_FIRST_ANGLE_WEIGHT) -> BranchTraits:
     """The scan's traits if it measures all four, else fill_unmeasured(scan, measure_completion()); either way
     the completion's diameter where it came from its model's skeleton (with_skeleton_diameter), which reads
-    closer than a scan (docs/traits.md).
+    closer than a scan, and where both read a crotch angle, their weighted mean (blended_angle; docs/traits.md).
 
-    measure_completion () -> BranchTraits is called once.
+    measure_completion () -> BranchTraits is called once; completion_angle_weight in [0, 1] (0: the scan's angle).
     """
     completion = measure_completion()
     merged = scan if not scan.unmeasured() else fill_unmeasured(scan, completion)
+    merged = blended_angle(merged, scan, completion, completion_angle_weight)
     if completion.filled_from.get("diameter_mm") != "skeleton":
         return merged
     return _with_diameter(merged, completion.diameter_mm, f"from completion: {completion.method['diameter_mm']}",
                           "skeleton")
+
+
+def blended_angle(traits: BranchTraits, scan: BranchTraits, completion: BranchTraits,
+                  completion_weight: float) -> BranchTraits:
+    """traits with the crotch angle (1 - w) x scan's + w x completion's where both read one and w > 0, else traits.
+
+    The method names both readings and filled_from says "scan and completion". Inputs are not changed.
+    """
+    if not 0.0 <= completion_weight <= 1.0:
+        raise ValueError(f"the completion's angle weight must be 0 to 1, got {completion_weight}")
+    scan_deg, completion_deg = scan.crotch_angle_deg, completion.crotch_angle_deg
+    if completion_weight == 0.0 or scan_deg is None or completion_deg is None:
+        return traits
+    angle_deg = (1.0 - completion_weight) * scan_deg + completion_weight * completion_deg
+    method = (f"{1.0 - completion_weight:g} x scan ({scan_deg:.1f} deg) + {completion_weight:g} x completion "
+              f"({completion_deg:.1f} deg)")
+    return replace(traits, crotch_angle_deg=float(angle_deg), method={**traits.method, "crotch_angle_deg": method},
+                   filled_from={**traits.filled_from, "crotch_angle_deg": "scan and completion"})
 
 
 def _with_diameter(traits: BranchTraits, diameter_mm: float, method: str, source: str, **geometry) -> BranchTraits:
@@ -959,16 +986,16 @@ def measure_readings(clouds_m, source: str = "readings", **measure_inputs) -> Br
     return readings[0] if len(readings) == 1 else median_traits(readings, source)
 
 
-def scan_and_completion_traits(measure_scan, measure_completion, scan_is_first: bool,
-                               scan_diameter_from_mm: float) -> BranchTraits:
+def scan_and_completion_traits(measure_scan, measure_completion, scan_is_first: bool, scan_diameter_from_mm: float,
+                               completion_angle_weight: float = SCAN_FIRST_ANGLE_WEIGHT) -> BranchTraits:
     """A completed branch's traits from its scan's and its completion's readings (each () -> BranchTraits).
 
-    Scan first: scan_first(scan, completion); else the completion's, with the scan's diameter where the
-    completion reads scan_diameter_from_mm or more (scan_diameter_if_thick). The extension's Compute Traits
-    and ``python -m onnx_export.complete`` choose so.
+    Scan first: scan_first(scan, completion, completion_angle_weight); else the completion's, with the scan's
+    diameter where the completion reads scan_diameter_from_mm or more (scan_diameter_if_thick). The extension's
+    Compute Traits and ``python -m onnx_export.complete`` choose so.
     """
     if scan_is_first:
-        return scan_first(measure_scan(), measure_completion)
+        return scan_first(measure_scan(), measure_completion, completion_angle_weight)
     return scan_diameter_if_thick(measure_completion(), measure_scan, scan_diameter_from_mm)
 
 

@@ -364,9 +364,11 @@ def measure_row(row: Row, branches: list[TestBranch], views: int, onnx_path: Pat
     return measurements
 
 
-def scan_first_measurements(row: Row, scan: list[Measurement], completed: list[Measurement]) -> list[Measurement]:
+def scan_first_measurements(row: Row, scan: list[Measurement], completed: list[Measurement],
+                            completion_angle_weight: float) -> list[Measurement]:
     """Per view of each branch, real2sim.traits.scan_first: the scan's traits with the completion's where the scan
-    cannot measure one, and the completion's diameter where its skeleton gave it.
+    cannot measure one, the completion's diameter where its skeleton gave it, and the crotch angle weighted
+    completion_angle_weight to the completion's where both read one.
 
     The row's cloud and CD are those of the cloud its diameter came from.
     """
@@ -374,7 +376,7 @@ def scan_first_measurements(row: Row, scan: list[Measurement], completed: list[M
     measurements = []
     for from_scan in scan:
         from_completion = by_view[(from_scan.branch.sample_id, from_scan.view)]
-        traits = scan_first(from_scan.traits, lambda: from_completion.traits)
+        traits = scan_first(from_scan.traits, lambda: from_completion.traits, completion_angle_weight)
         source = from_completion if "diameter_mm" in traits.filled_from else from_scan
         measurements.append(Measurement(row.name, from_scan.branch, from_scan.view, traits, source.cd_l1_x1000,
                                         source.cloud_m))
@@ -390,7 +392,8 @@ def measure_rows(rows, branches: list[TestBranch], views: int, onnx_paths: dict,
     measurements = {}
     for row in rows:
         measurements[row.name] = (
-            scan_first_measurements(row, measurements[BASELINE.name], measurements[row.completes])
+            scan_first_measurements(row, measurements[BASELINE.name], measurements[row.completes],
+                                    reading.scan_first_angle_weight)
             if row.cloud == "scan-first" else
             measure_row(row, branches, views, onnx_paths.get(row.name), options, threads, workers, reading,
                         measurements.get(BASELINE.name)))

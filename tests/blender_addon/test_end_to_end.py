@@ -221,7 +221,8 @@ def test_complete_makes_completed_points_and_a_skeleton_curve_with_the_predicted
 def test_scan_first_measures_the_scan_and_takes_from_the_completion_only_its_gaps(loop):
     from blender_addon.operators_traits import branch_inputs
     from headless.point_cloud_objects import point_cloud_object, points_world
-    from real2sim.traits import TRAITS, TraitOptions, fill_unmeasured, measure_branch
+    from onnx_export.runtime import CompletionReading
+    from real2sim.traits import TRAITS, TraitOptions, fill_unmeasured, measure_branch, scan_first
 
     completed = sorted((o for o in bpy.data.objects if o.get("real2sim_kind") == "completed"), key=lambda o: o.name)
     if not completed:
@@ -243,9 +244,12 @@ def test_scan_first_measures_the_scan_and_takes_from_the_completion_only_its_gap
         assert bpy.ops.real2sim.compute_traits() == {"FINISHED"}
         rows = {row.object_name: row for row in settings.trait_rows}
         scan_traits = measure_branch(**branch_inputs(scan, scene), options=TraitOptions())
-        assert not scan_traits.unmeasured()  # the biggest branch's scan measures all: its completion is not used
+        assert not scan_traits.unmeasured()  # the biggest branch's scan measures all: its completion gives no gap
+        own_whole = measure_branch(**branch_inputs(whole, scene, predicted_skeleton=True), options=TraitOptions())
+        expected_whole = scan_first(scan_traits, lambda: own_whole)  # the angle meaned where the completion reads one
+        assert rows[whole.name].notes == expected_whole.row()["notes"]
         for name in TRAITS:
-            assert getattr(rows[whole.name], name) == pytest.approx(getattr(scan_traits, name), rel=1e-6)
+            assert getattr(rows[whole.name], name) == pytest.approx(getattr(expected_whole, name), rel=1e-6)
         own = measure_branch(**branch_inputs(gappy, scene, predicted_skeleton=True), options=TraitOptions())
         expected = fill_unmeasured(measure_branch(**branch_inputs(sparse, scene), options=TraitOptions()), own)
         assert expected.filled_from and rows[gappy.name].notes == expected.row()["notes"]
@@ -275,6 +279,18 @@ def test_scan_first_measures_the_scan_and_takes_from_the_completion_only_its_gap
             for name in row.measured.split(",")[1:]:  # the other traits stay the completion's
                 assert getattr(row, name) == pytest.approx(getattr(own_stand_in, name), rel=1e-6)
             assert ("diameter_mm: from scan (completion:" in row.notes) == (diameter != own_stand_in.diameter_mm)
+        # On again: the scan's traits, the crotch angle weighted Scan first angle weight to the completion's.
+        settings.traits_scan_first = True
+        assert own_stand_in.crotch_angle_deg != pytest.approx(scan_traits.crotch_angle_deg, abs=0.1)
+        for weight in (CompletionReading().scan_first_angle_weight, 0.0, 1.0):
+            settings.completion_scan_first_angle_weight = weight
+            assert bpy.ops.real2sim.compute_traits() == {"FINISHED"}
+            row = settings.trait_rows[0]
+            expected = scan_first(scan_traits, lambda: own_stand_in, weight)
+            assert row.crotch_angle_deg == pytest.approx(expected.crotch_angle_deg, rel=1e-6)
+            assert row.diameter_mm == pytest.approx(scan_traits.diameter_mm, rel=1e-6)
+            assert ("0.5 x scan (" in row.notes) == (weight == 0.5)
+        settings.property_unset("completion_scan_first_angle_weight")
         bpy.data.objects.remove(stand_in)
         # With the scan deleted: the completion's own traits.
         settings.traits_scan_first = True
@@ -289,6 +305,7 @@ def test_scan_first_measures_the_scan_and_takes_from_the_completion_only_its_gap
         settings.property_unset("traits_predicted_skeleton")
         settings.property_unset("completion_scan_diameter_from_mm")
         settings.property_unset("completion_diameter_from_skeleton")
+        settings.property_unset("completion_scan_first_angle_weight")
         if "sparse_scan" in bpy.data.objects:
             bpy.data.objects.remove(bpy.data.objects["sparse_scan"])
 

@@ -74,7 +74,7 @@ def test_the_bundled_model_reads_a_known_branch(completed):
     assert (good["tree_id"], good["branch_id"]) == ("t0", "1")
     assert abs(float(good["diameter_mm"]) - BRANCH_DIAMETER_MM) < 0.5  # measured 18.10
     assert "2 x the median skeleton radius" in good["notes"]  # the diameter is the skeleton's
-    assert abs(float(good["crotch_angle_deg"]) - CROTCH_ANGLE_DEG) < 1.0  # the scan's, scan first
+    assert abs(float(good["crotch_angle_deg"]) - CROTCH_ANGLE_DEG) < 1.0  # scan first: its mean with the completions'
     assert abs(float(good["length_cm"]) - 100 * BRANCH_LENGTH_M) < 1.0
     assert abs(float(good["height_cm"]) - 100 * JUNCTION_M[2]) < 1.0
 
@@ -119,7 +119,7 @@ def test_without_scan_first_the_completion_gives_the_traits_and_the_skeleton_the
     assert _run(scene, tmp_path / "completion.csv", "--no-scan-first") == 0
     completion, scan_first = _rows(tmp_path / "completion.csv")[0], _rows(completed[0])[0]
     assert completion["diameter_mm"] == scan_first["diameter_mm"]  # the skeleton's either way
-    assert completion["crotch_angle_deg"] != scan_first["crotch_angle_deg"]  # the completions' median, not the scan's
+    assert completion["crotch_angle_deg"] != scan_first["crotch_angle_deg"]  # not meaned with the scan's
     assert abs(float(completion["crotch_angle_deg"]) - CROTCH_ANGLE_DEG) < 3.0
 
 

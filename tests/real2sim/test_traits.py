@@ -290,7 +290,7 @@ def test_cli_scan_first_takes_from_the_completion_only_what_the_scan_cannot_meas
     write_pcd(tmp_path / "tree_007_b003.pcd", sc["cloud"])  # a scan that measures everything
     write_pcd(tmp_path / "tree_007_b004.pcd", sc["cloud"][:3])  # a scan that measures nothing
     write_pcd(tmp_path / "b004_completed.pcd", sc["cloud"])
-    write_pcd(tmp_path / "b003_completed.pcd", sc["cloud"][:3] + 0.2)  # never used: the scan measures all
+    write_pcd(tmp_path / "b003_completed.pcd", sc["cloud"][:3] + 0.2)  # measures nothing: the scan's traits stand
     out = tmp_path / "traits.csv"
     scans = [str(tmp_path / "tree_007_b003.pcd"), str(tmp_path / "tree_007_b004.pcd")]
     completions = [str(tmp_path / "b003_completed.pcd"), str(tmp_path / "b004_completed.pcd")]
@@ -433,20 +433,45 @@ def test_with_skeleton_diameter_takes_the_median_skeleton_diameter_over_the_scan
 
     # A thick skeleton diameter keeps its reading: the scan rule mends the cloud's thin reading only.
     assert scan_diameter_if_thick(read, never, 15.0) is read
-    # Scan first takes it over the scan's own diameter, and the rest from the scan (the completion only for gaps).
+    # Scan first takes it over the scan's own diameter, and the rest from the scan (the completion only for gaps;
+    # the angle the scan's alone at weight 0, the next test blends it).
     scan = BranchTraits(diameter_mm=27.0, crotch_angle_deg=50.0, length_cm=40.0, height_cm=90.0, polyline_m=line * 3)
-    first = scan_first(scan, lambda: read)
+    first = scan_first(scan, lambda: read, 0.0)
     assert first.diameter_mm == 24.0 and first.filled_from == {"diameter_mm": "skeleton"}
     assert (first.crotch_angle_deg, first.length_cm, first.height_cm) == (50.0, 40.0, 90.0)
     assert first.polyline_m is scan.polyline_m and scan.diameter_mm == 27.0
     assert first.row()["notes"].startswith("diameter_mm: from completion: 2 x the median skeleton radius")
     gappy = BranchTraits(diameter_mm=None, crotch_angle_deg=50.0, reasons={"diameter_mm": "arc too short",
                                                                            "length_cm": "no tip", "height_cm": "no"})
-    filled = scan_first(gappy, lambda: read)
+    filled = scan_first(gappy, lambda: read, 0.0)
     assert (filled.diameter_mm, filled.crotch_angle_deg, filled.length_cm) == (24.0, 50.0, 42.0)
     assert filled.filled_from == {"diameter_mm": "skeleton", "length_cm": "completion", "height_cm": "completion"}
     assert "diameter_mm" not in filled.reasons
-    assert scan_first(scan, lambda: cloud) is scan  # a cloud's diameter: the scan's stands
+    assert scan_first(scan, lambda: cloud, 0.0) is scan  # a cloud's diameter: the scan's stands
+
+
+def test_scan_first_reads_the_crotch_angle_as_the_weighted_mean_of_scan_and_completion_where_both_read_one():
+    from real2sim.traits import SCAN_FIRST_ANGLE_WEIGHT, BranchTraits, blended_angle, scan_first
+
+    scan = BranchTraits(diameter_mm=12.0, crotch_angle_deg=50.0, length_cm=40.0, height_cm=90.0)
+    completion = BranchTraits(diameter_mm=10.0, crotch_angle_deg=62.0, length_cm=45.0, height_cm=91.0)
+    mean = scan_first(scan, lambda: completion)
+    assert mean.crotch_angle_deg == pytest.approx((1 - SCAN_FIRST_ANGLE_WEIGHT) * 50.0 + SCAN_FIRST_ANGLE_WEIGHT * 62.0)
+    assert (mean.diameter_mm, mean.length_cm, mean.height_cm) == (12.0, 40.0, 90.0)  # the rest stays the scan's
+    assert mean.filled_from == {"crotch_angle_deg": "scan and completion"}
+    assert "scan (50.0 deg)" in mean.row()["notes"] and "completion (62.0 deg)" in mean.row()["notes"]
+    assert scan_first(scan, lambda: completion, 0.25).crotch_angle_deg == pytest.approx(53.0)
+    assert scan_first(scan, lambda: completion, 1.0).crotch_angle_deg == pytest.approx(62.0)
+    assert scan.crotch_angle_deg == 50.0 and scan.filled_from == {}  # untouched
+    # One reading alone: the scan's angle, or the completion's for a scan that reads none.
+    no_angle = BranchTraits(crotch_angle_deg=None, reasons={"crotch_angle_deg": "no trunk given"})
+    assert scan_first(scan, lambda: no_angle).crotch_angle_deg == 50.0
+    gap = BranchTraits(diameter_mm=12.0, crotch_angle_deg=None, length_cm=40.0, height_cm=90.0,
+                       reasons={"crotch_angle_deg": "branch too short for a direction"})
+    filled = scan_first(gap, lambda: completion)
+    assert filled.crotch_angle_deg == 62.0 and filled.filled_from == {"crotch_angle_deg": "completion"}
+    with pytest.raises(ValueError, match="0 to 1, got 1.5"):
+        blended_angle(scan, scan, completion, 1.5)
 
 
 def test_median_traits_takes_each_trait_from_the_readings_that_measure_it():

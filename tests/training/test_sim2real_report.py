@@ -80,6 +80,7 @@ def test_per_branch_table_matches_the_summary(report):
 
 
 def test_scan_first_rows_keep_the_scan_and_fill_in_from_their_model(report):
+    from onnx_export.runtime import CompletionReading
     from training.sim2real_report import BASELINE, SCAN_FIRST_ROWS
 
     rows = list(csv.DictReader((report / "branches.csv").open()))
@@ -96,6 +97,11 @@ def test_scan_first_rows_keep_the_scan_and_fill_in_from_their_model(report):
                 expected = scan[case][trait] or model[case][trait]  # "" where unmeasured
                 if trait == "diameter_mm" and "skeleton radius" in model[case]["notes"]:
                     expected = model[case][trait]  # a skeleton's diameter reads closer than a scan's
+                if trait == "crotch_angle_deg" and scan[case][trait] and model[case][trait]:
+                    weight = CompletionReading().scan_first_angle_weight  # the budget's: the default
+                    mean = (1 - weight) * float(scan[case][trait]) + weight * float(model[case][trait])
+                    assert float(measured[trait]) == pytest.approx(mean, abs=1e-3), (row.name, case)
+                    continue
                 assert measured[trait] == expected, (row.name, case, trait)
         for trait in ("diameter", "angle"):
             assert float(summary[row.name][f"{trait}_measured_percent"]) >= max(
