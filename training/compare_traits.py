@@ -6,8 +6,11 @@
 Every reading measures the same views of the same branches: the scan is the raw partial, a model
 is the median over its mirrored completions, its diameter its skeletons' for a model fitted to the
 scan's circles, else the partial's where that median reads a thick branch (as in the Sim2Real
-report, whose budget file says how branches are measured). Errors are paired: a view counts for a
-trait only where the truth, the scan and every model measure it. Intervals resample whole trees,
+report, whose budget file says how branches are measured). Each model also gets its scan-first
+reading, as the product reads a completed scan by default (real2sim.traits.scan_first: the scan's
+traits, the skeleton's diameter, the two crotch angles' weighted mean), derived from the two readings
+without measuring again. Errors are paired: a view counts for a trait only where the truth, the scan
+and every model measure it. Intervals resample whole trees,
 since one tree's branches are not independent. Each reading's traits are kept under OUT/readings,
 keyed by the model file's hash and the branches read, so a rerun, or a rerun with one more model,
 measures only what is new.
@@ -28,12 +31,14 @@ import numpy as np
 
 from onnx_export.runtime import BranchCompleter, ModelCompatibilityError
 from real2sim.atomic import atomic_write_bytes
+from real2sim.traits import BranchTraits, scan_first
 from real2sim.scan_realism import class_labels, diameter_class
 from real2sim.trait_metrics import PairedDifference, agreement, error_summary, tree_bootstrap_difference
 from training.sim2real_report import (ALL_SPLITS, BASELINE, ReportConfig, ReportConfigError, Row, TestBranch,
                                       load_report_config, measure_row, test_branches)
 
 SCAN = "scan"
+SCAN_FIRST = ", scan first"  # a model's scan-first reading is named <model><SCAN_FIRST>
 COMPARED_TRAITS = ("diameter_mm", "crotch_angle_deg")
 
 
@@ -60,6 +65,7 @@ class Readings:
     diameter_mm: np.ndarray  # (B, V)
     crotch_angle_deg: np.ndarray  # (B, V)
     cd_l1_x1000: np.ndarray  # (B, V)
+    diameter_from_skeleton: np.ndarray | None = None  # (B, V) bool: the diameter is the model's skeleton's
 
 
 def model_label(path: Path) -> str:
@@ -81,11 +87,12 @@ def reading_key(model: Path | None, branches: list[TestBranch], views: int, conf
     return digest.hexdigest()
 
 
-def _as_array(measurements, branches: list[TestBranch], views: int, attribute: str) -> np.ndarray:
+def _as_array(measurements, branches: list[TestBranch], views: int, value_of) -> np.ndarray:
+    """(B, V) value_of(measurement) (a number, True / False, or None: NaN) of each branch and view."""
     index = {b.sample_id: i for i, b in enumerate(branches)}
     values = np.full((len(branches), views), np.nan)
     for m in measurements:
-        value = getattr(m.traits, attribute) if attribute in COMPARED_TRAITS else getattr(m, attribute)
+        value = value_of(m)
         values[index[m.branch.sample_id], m.view] = np.nan if value is None else value
     return values
 
@@ -95,8 +102,11 @@ def measure_readings(name: str, model: Path | None, branches: list[TestBranch], 
     """One reading (the scan when model is None) of the first views views of every branch."""
     row = BASELINE if model is None else Row(name, "model")
     measurements = measure_row(row, branches, views, model, config.traits, threads, workers, config.completion)
-    return Readings(name, *(_as_array(measurements, branches, views, a)
-                            for a in (*COMPARED_TRAITS, "cd_l1_x1000")))
+    traits = [_as_array(measurements, branches, views, lambda m, t=t: getattr(m.traits, t)) for t in COMPARED_TRAITS]
+    cd = _as_array(measurements, branches, views, lambda m: m.cd_l1_x1000)
+    from_skeleton = _as_array(measurements, branches, views,
+                              lambda m: m.traits.filled_from.get("diameter_mm") == "skeleton") == 1.0
+    return Readings(name, *traits, cd, from_skeleton)
 
 
 def cached_readings(name: str, model: Path | None, branches: list[TestBranch], views: int, config: ReportConfig,
@@ -107,16 +117,41 @@ def cached_readings(name: str, model: Path | None, branches: list[TestBranch], v
     try:
         with np.load(path) as stored:
             if str(stored["key"]) == key:
-                return Readings(name, stored["diameter_mm"], stored["crotch_angle_deg"], stored["cd_l1_x1000"]), True
+                return Readings(name, stored["diameter_mm"], stored["crotch_angle_deg"], stored["cd_l1_x1000"],
+                                stored["diameter_from_skeleton"]), True
     except (OSError, ValueError, KeyError, zipfile.BadZipFile):  # absent or unreadable: measured again
         pass
     readings = measure_readings(name, model, branches, views, config, threads, workers)
     buffer = io.BytesIO()
     np.savez(buffer, key=np.array(key), diameter_mm=readings.diameter_mm, crotch_angle_deg=readings.crotch_angle_deg,
-             cd_l1_x1000=readings.cd_l1_x1000)
+             cd_l1_x1000=readings.cd_l1_x1000, diameter_from_skeleton=readings.diameter_from_skeleton)
     folder.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(path, buffer.getvalue())
     return readings, False
+
+
+def _traits_of_view(readings: Readings, index: tuple[int, int]) -> BranchTraits:
+    """One view's compared traits as BranchTraits (the others unmeasured), a skeleton's diameter marked so."""
+    def value(of_views: np.ndarray) -> float | None:
+        return float(of_views[index]) if np.isfinite(of_views[index]) else None
+
+    skeleton = readings.diameter_from_skeleton is not None and bool(readings.diameter_from_skeleton[index])
+    return BranchTraits(diameter_mm=value(readings.diameter_mm), crotch_angle_deg=value(readings.crotch_angle_deg),
+                        method={"diameter_mm": "its skeleton's"} if skeleton else {},
+                        filled_from={"diameter_mm": "skeleton"} if skeleton else {})
+
+
+def scan_first_readings(scan: Readings, model: Readings, completion_angle_weight: float) -> Readings:
+    """The model's scan-first reading of every view (real2sim.traits.scan_first of the scan's and the model's);
+    its CD that of the cloud its diameter came from, as in the Sim2Real report."""
+    diameter, angle, cd = (np.full(scan.diameter_mm.shape, np.nan) for _ in range(3))
+    for index in np.ndindex(scan.diameter_mm.shape):
+        of_model = _traits_of_view(model, index)
+        traits = scan_first(_traits_of_view(scan, index), lambda: of_model, completion_angle_weight)
+        diameter[index] = np.nan if traits.diameter_mm is None else traits.diameter_mm
+        angle[index] = np.nan if traits.crotch_angle_deg is None else traits.crotch_angle_deg
+        cd[index] = (model if "diameter_mm" in traits.filled_from else scan).cd_l1_x1000[index]
+    return Readings(model.name + SCAN_FIRST, diameter, angle, cd)
 
 
 def paired_mask(readings: list[Readings], truth: np.ndarray, trait: str) -> np.ndarray:
@@ -268,6 +303,8 @@ def main(argv: list[str] | None = None) -> int:
         if reused:
             print(f"{label}: reusing {folder / (label + '.npz')}")
         readings.append(reading)
+    readings += [scan_first_readings(readings[0], model, config.completion.scan_first_angle_weight)
+                 for model in readings[1:]]
     result = compare(readings, branches)
     trees = sorted({b.tree_id for b in branches})
     title = f"{args.data} {args.split}: {len(branches)} branches of {len(trees)} trees x {views} view(s)"

@@ -68,6 +68,25 @@ def test_models_are_compared_with_the_scan_and_with_the_first_model():
     assert "| a | 1.00, +1.00 | 1.00, +1.00 (3) | - | - | - | 1.00, -1.00 | 0.00 |" in comparison_markdown(result, "t")
 
 
+def test_a_scan_first_reading_is_the_scan_with_the_skeletons_diameter_and_the_angles_mean():
+    from training.compare_traits import scan_first_readings
+
+    nan = np.nan
+    scan = Readings("scan", np.array([[12.0, nan, 14.0]]), np.array([[50.0, 40.0, nan]]), np.array([[1.0, 1.0, 1.0]]),
+                    np.zeros((1, 3), dtype=bool))
+    model = Readings("m", np.array([[10.0, 11.0, 9.0]]), np.array([[60.0, nan, 30.0]]), np.array([[2.0, 2.0, 2.0]]),
+                     np.array([[True, False, False]]))
+    first = scan_first_readings(scan, model, 0.25)
+    assert first.name == "m, scan first"
+    # view 0: the skeleton's diameter over the scan's, the angle 0.75 x 50 + 0.25 x 60; view 1: the model fills the
+    # scan's missing diameter and the scan's angle stands alone; view 2: the scan's diameter (the model's is its
+    # cloud's), the model's angle where the scan has none.
+    np.testing.assert_allclose(first.diameter_mm, [[10.0, 11.0, 14.0]])
+    np.testing.assert_allclose(first.crotch_angle_deg, [[52.5, 40.0, 30.0]])
+    np.testing.assert_allclose(first.cd_l1_x1000, [[2.0, 2.0, 1.0]])  # the CD of the cloud the diameter came from
+    np.testing.assert_allclose(scan_first_readings(scan, model, 0.0).crotch_angle_deg, [[50.0, 40.0, 30.0]])
+
+
 def test_a_readings_key_changes_with_the_files_it_reads(tmp_path):
     from training.compare_traits import reading_key
 
@@ -115,9 +134,11 @@ def test_the_comparison_reads_as_the_report_does_and_reuses_its_readings(report,
             "--budget", "tiny", "--out", str(out)]
     assert main(args) == 0
     result = json.loads((out / "comparison.json").read_text())
-    assert [r["name"] for r in result["rows"]] == ["scan", "joint-gsv-fb", "adapointr-fb"]
+    first = ["joint-gsv-fb, scan first", "adapointr-fb, scan first"]
+    assert [r["name"] for r in result["rows"]] == ["scan", "joint-gsv-fb", "adapointr-fb", *first]
     assert [(d["a"], d["b"]) for d in result["differences"]] == [
-        ("joint-gsv-fb", "scan"), ("adapointr-fb", "scan"), ("adapointr-fb", "joint-gsv-fb")]
+        ("joint-gsv-fb", "scan"), ("adapointr-fb", "scan"), *((name, "scan") for name in first),
+        ("adapointr-fb", "joint-gsv-fb"), *((name, "joint-gsv-fb") for name in first)]
     assert "| joint-gsv-fb |" in (out / "comparison.md").read_text()
 
     # The same model, branches and options as the report's Joint-GSV-FB row read the same traits.
@@ -126,16 +147,25 @@ def test_the_comparison_reads_as_the_report_does_and_reuses_its_readings(report,
                 if r["view"] == "0"}
     stored = np.load(out / "readings" / "joint-gsv-fb.npz")
     scan = np.load(out / "readings" / "scan.npz")
+    other = np.load(out / "readings" / "adapointr-fb.npz")  # a view is paired where every reading measures it
+    first_row = next(r for r in result["rows"] if r["name"] == "joint-gsv-fb, scan first")
+    errors = []
     for i, branch in enumerate(branches):
         for row, readings in (("Joint-GSV-FB", stored), ("Baseline (raw partial)", scan)):
             expected = reported[(row, branch.tree_id, str(branch.branch_id))]["diameter_mm"]
             value = readings["diameter_mm"][i, 0]
             assert (np.isnan(value) if expected == "" else value == pytest.approx(float(expected), abs=1e-3))
+        # ... and its scan-first reading is the report's scan-first row (its angle error over the paired views)
+        of_report = reported[("Joint-GSV-FB, scan first", branch.tree_id, str(branch.branch_id))]
+        paired = all(np.isfinite(r["crotch_angle_deg"][i, 0]) for r in (stored, other, scan))
+        if paired and of_report["true_crotch_angle_deg"]:
+            errors.append(abs(float(of_report["crotch_angle_deg"]) - float(of_report["true_crotch_angle_deg"])))
+    assert first_row["crotch_angle_deg"]["mae"] == pytest.approx(np.mean(errors), abs=1e-3)
 
     stamps = [p.stat().st_mtime_ns for p in sorted((out / "readings").glob("*.npz"))]
     capsys.readouterr()
     assert main(args) == 0
-    assert capsys.readouterr().out.count("reusing") == 3
+    assert capsys.readouterr().out.count("reusing") == 3  # the scan-first readings are derived, never stored
     assert [p.stat().st_mtime_ns for p in sorted((out / "readings").glob("*.npz"))] == stamps
     assert json.loads((out / "comparison.json").read_text())["rows"] == result["rows"]
     assert main([*args[:-2], "--every", "2", "--out", str(out)]) == 0  # other branches: measured again
