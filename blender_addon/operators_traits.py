@@ -84,9 +84,9 @@ def measure_object(obj: bpy.types.Object, scene: bpy.types.Scene, options, scan_
     predicted_skeleton is read as the median over its mirrors' completions (real2sim.traits.median_traits).
     reading (onnx_export.runtime.CompletionReading): with diameter_from_skeleton, a completed cloud's diameter
     is its skeletons' where their radii are the scan's circles (real2sim.traits.skeleton_diameter_mm), with
-    scan first too, whose crotch angle weighs the completion's by scan_first_angle_weight; without scan first,
-    a diameter read from the completed cloud at scan_diameter_from_mm or thicker (0: never) is its scan's
-    (scan_diameter_if_thick)."""
+    scan first too, whose crotch angle weighs the completion's by scan_first_angle_weight_for its mirrors;
+    without scan first, a diameter read from the completed cloud at scan_diameter_from_mm or thicker (0: never)
+    is its scan's (scan_diameter_if_thick)."""
     from real2sim import traits
 
     def measure(cloud: bpy.types.Object):
@@ -101,8 +101,10 @@ def measure_object(obj: bpy.types.Object, scene: bpy.types.Scene, options, scan_
     scan = scan_of(obj)
     if scan is None:
         return measure(obj)
+    completions = 1 if predicted_skeleton else 1 + len(mirrored_completions(obj))
     return traits.scan_and_completion_traits(lambda: measure(scan), lambda: measure(obj), scan_first,
-                                             reading.scan_diameter_from_mm, reading.scan_first_angle_weight)
+                                             reading.scan_diameter_from_mm,
+                                             reading.scan_first_angle_weight_for(completions))
 
 
 def row_ids(obj: bpy.types.Object) -> tuple[str, str]:

@@ -70,7 +70,7 @@ def read_completed_branch(scan_m: np.ndarray, completions: list[BranchCompletion
                                   trunk, junction_m=junction_m, options=options)
 
     return scan_and_completion_traits(measure_scan, measure_completions, scan_is_first, reading.scan_diameter_from_mm,
-                                      reading.scan_first_angle_weight)
+                                      reading.scan_first_angle_weight_for(len(completions)))
 
 
 def _completion_stems(paths: list[Path], ids: list[tuple[str, str]]) -> list[str]:

@@ -135,9 +135,15 @@ class CompletionReading:
     # the unseen trees and test too; the window was chosen on validation (docs/training.md, session 41).
     diameter_from_skeleton: bool = True
     skeleton_diameter_window_m: tuple[float, float] = (0.01, 0.11)
-    # Scan first: where the scan and the completion both read a crotch angle, the completion's weight in their
-    # mean (real2sim.traits.blended_angle); 0: the scan's angle.
+    # Scan first: where the scan and the median of all the mirrors' completions both read a crotch angle, the
+    # completion's weight in their mean (real2sim.traits.blended_angle; scan_first_angle_weight_for); 0: the scan's.
     scan_first_angle_weight: float = SCAN_FIRST_ANGLE_WEIGHT
+
+    def scan_first_angle_weight_for(self, completions: int) -> float:
+        """The completion's weight in a scan-first crotch angle read from this many mirrored completions of a scan:
+        scan_first_angle_weight for the median of all of MIRRORS, 0 (the scan's angle) for fewer, since one
+        completion's angle meaned with the scan's reads worse than the scan's (docs/training.md, session 45)."""
+        return self.scan_first_angle_weight if completions >= len(MIRRORS) else 0.0
 
     def __post_init__(self) -> None:
         if not 1 <= int(self.mirrors) <= len(MIRRORS):

@@ -80,10 +80,10 @@ __all__ = [
 _RING = np.column_stack([np.cos(np.linspace(0, 2 * np.pi, 24, endpoint=False)),
                          np.sin(np.linspace(0, 2 * np.pi, 24, endpoint=False))])  # unit circle samples (24, 2)
 TRAITS = ("diameter_mm", "crotch_angle_deg", "length_cm", "height_cm")
-# A scan-first crotch angle, where the scan and its completion both read one, is their mean: the two
-# readings' errors are nearly independent (correlation -0.09 to 0.36), so the mean reads 0.91x, 0.89x and
-# 0.74x the scan's error on the bundled model's validation, test and 20 unseen trees (weights 0.25 and 1/3
-# read within 0.05 degrees of it on validation; docs/training.md, session 45).
+# A scan-first crotch angle, where the scan and the median of its mirrored completions both read one, is their
+# mean: the two readings' errors are nearly independent (correlation -0.09 to 0.36), so the mean reads 0.91x,
+# 0.89x and 0.74x the scan's error on the bundled model's validation, test and 20 unseen trees (weights 0.25
+# and 1/3 read within 0.05 degrees of it on validation; one completion's mean 1.13x; docs/training.md, session 45).
 SCAN_FIRST_ANGLE_WEIGHT = 0.5
 CSV_COLUMNS = ("tree_id", "branch_id", *TRAITS, "notes")
 
@@ -1168,7 +1168,9 @@ def _measure_cli_branch(path: Path, completed: Path | None, branch_id: str, args
             return _cannot(BranchTraits(), points)
         return measure_branch(points, trunk_axis_m=trunk_axis, junction_m=junction, options=options)
 
-    return scan_first(traits, measure_completed_cloud).row()
+    # One completion per scan: its angle meaned with the scan's reads worse than the scan's alone (the mean helps
+    # only for the median over a scan's mirrored completions; docs/training.md, session 45), so the scan's stands.
+    return scan_first(traits, measure_completed_cloud, 0.0).row()
 
 
 def add_branch_cloud_arguments(parser: argparse.ArgumentParser) -> None:

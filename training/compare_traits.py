@@ -303,8 +303,8 @@ def main(argv: list[str] | None = None) -> int:
         if reused:
             print(f"{label}: reusing {folder / (label + '.npz')}")
         readings.append(reading)
-    readings += [scan_first_readings(readings[0], model, config.completion.scan_first_angle_weight)
-                 for model in readings[1:]]
+    angle_weight = config.completion.scan_first_angle_weight_for(config.completion.mirrors)
+    readings += [scan_first_readings(readings[0], model, angle_weight) for model in readings[1:]]
     result = compare(readings, branches)
     trees = sorted({b.tree_id for b in branches})
     title = f"{args.data} {args.split}: {len(branches)} branches of {len(trees)} trees x {views} view(s)"

@@ -393,7 +393,7 @@ def measure_rows(rows, branches: list[TestBranch], views: int, onnx_paths: dict,
     for row in rows:
         measurements[row.name] = (
             scan_first_measurements(row, measurements[BASELINE.name], measurements[row.completes],
-                                    reading.scan_first_angle_weight)
+                                    reading.scan_first_angle_weight_for(reading.mirrors))
             if row.cloud == "scan-first" else
             measure_row(row, branches, views, onnx_paths.get(row.name), options, threads, workers, reading,
                         measurements.get(BASELINE.name)))

@@ -219,9 +219,10 @@ def test_complete_makes_completed_points_and_a_skeleton_curve_with_the_predicted
 
 
 def test_scan_first_measures_the_scan_and_takes_from_the_completion_only_its_gaps(loop):
+    from blender_addon.operators_completion import MIRRORED_DENSE
     from blender_addon.operators_traits import branch_inputs
-    from headless.point_cloud_objects import point_cloud_object, points_world
-    from onnx_export.runtime import CompletionReading
+    from headless.point_cloud_objects import point_cloud_object, points_world, write_point_vectors
+    from onnx_export.runtime import MIRRORS, CompletionReading
     from real2sim.traits import TRAITS, TraitOptions, fill_unmeasured, measure_branch, scan_first
 
     completed = sorted((o for o in bpy.data.objects if o.get("real2sim_kind") == "completed"), key=lambda o: o.name)
@@ -279,9 +280,14 @@ def test_scan_first_measures_the_scan_and_takes_from_the_completion_only_its_gap
             for name in row.measured.split(",")[1:]:  # the other traits stay the completion's
                 assert getattr(row, name) == pytest.approx(getattr(own_stand_in, name), rel=1e-6)
             assert ("diameter_mm: from scan (completion:" in row.notes) == (diameter != own_stand_in.diameter_mm)
-        # On again: the scan's traits, the crotch angle weighted Scan first angle weight to the completion's.
+        # On again: the scan's traits; its crotch angle meaned with the completion's only where the completion is
+        # read over all the mirrors (one completion's angle would make the mean worse).
         settings.traits_scan_first = True
         assert own_stand_in.crotch_angle_deg != pytest.approx(scan_traits.crotch_angle_deg, abs=0.1)
+        assert bpy.ops.real2sim.compute_traits() == {"FINISHED"}
+        assert settings.trait_rows[0].crotch_angle_deg == pytest.approx(scan_traits.crotch_angle_deg, rel=1e-6)
+        for number in range(1, len(MIRRORS)):  # the mirrors' completions, stand-ins too: their median is its own
+            write_point_vectors(stand_in, MIRRORED_DENSE.format(number), points_world(other))
         for weight in (CompletionReading().scan_first_angle_weight, 0.0, 1.0):
             settings.completion_scan_first_angle_weight = weight
             assert bpy.ops.real2sim.compute_traits() == {"FINISHED"}

@@ -290,7 +290,8 @@ def test_cli_scan_first_takes_from_the_completion_only_what_the_scan_cannot_meas
     write_pcd(tmp_path / "tree_007_b003.pcd", sc["cloud"])  # a scan that measures everything
     write_pcd(tmp_path / "tree_007_b004.pcd", sc["cloud"][:3])  # a scan that measures nothing
     write_pcd(tmp_path / "b004_completed.pcd", sc["cloud"])
-    write_pcd(tmp_path / "b003_completed.pcd", sc["cloud"][:3] + 0.2)  # measures nothing: the scan's traits stand
+    # One completion per scan: even one that reads another angle leaves the scan's (a mean helps only over mirrors).
+    write_pcd(tmp_path / "b003_completed.pcd", scene(angle_deg=40.0)["cloud"])
     out = tmp_path / "traits.csv"
     scans = [str(tmp_path / "tree_007_b003.pcd"), str(tmp_path / "tree_007_b004.pcd")]
     completions = [str(tmp_path / "b003_completed.pcd"), str(tmp_path / "b004_completed.pcd")]

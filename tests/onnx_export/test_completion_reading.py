@@ -1,0 +1,29 @@
+"""CompletionReading: its checks and the scan-first angle weight it gives per number of mirrored completions."""
+
+from __future__ import annotations
+
+import pytest
+
+from onnx_export.runtime import MIRRORS, CompletionReading
+from real2sim.traits import SCAN_FIRST_ANGLE_WEIGHT
+
+
+def test_the_angle_is_meaned_only_over_the_median_of_all_the_mirrors():
+    reading = CompletionReading()
+    assert reading.scan_first_angle_weight == SCAN_FIRST_ANGLE_WEIGHT
+    assert reading.scan_first_angle_weight_for(len(MIRRORS)) == SCAN_FIRST_ANGLE_WEIGHT
+    for fewer in range(1, len(MIRRORS)):  # one completion's angle meaned with the scan's reads worse than the scan
+        assert reading.scan_first_angle_weight_for(fewer) == 0.0
+    assert CompletionReading(scan_first_angle_weight=0.0).scan_first_angle_weight_for(len(MIRRORS)) == 0.0
+
+
+@pytest.mark.parametrize("fields, message", [
+    ({"mirrors": 0}, "mirrors must be 1 to 4"),
+    ({"scan_diameter_from_mm": -1.0}, "scan_diameter_from_mm must be 0"),
+    ({"scan_first_angle_weight": 1.5}, "scan_first_angle_weight must be 0 to 1, got 1.5"),
+    ({"scan_first_angle_weight": -0.1}, "scan_first_angle_weight must be 0 to 1"),
+    ({"skeleton_diameter_window_m": (0.1, 0.01)}, "the first the nearer"),
+])
+def test_bad_settings_are_refused_naming_the_field(fields, message):
+    with pytest.raises(ValueError, match=message):
+        CompletionReading(**fields)
