@@ -89,22 +89,23 @@ def measure_object(obj: bpy.types.Object, scene: bpy.types.Scene, options, scan_
     is its scan's (scan_diameter_if_thick)."""
     from real2sim import traits
 
-    def measure(cloud: bpy.types.Object):
+    def mirrors_of(cloud: bpy.types.Object) -> list[np.ndarray]:
+        return [] if predicted_skeleton else mirrored_completions(cloud)  # the mirrors have no skeleton curve
+
+    def measure(cloud: bpy.types.Object, mirrored: list[np.ndarray]):
         inputs = branch_inputs(cloud, scene, predicted_skeleton)
         trunk = traits.trunk_axis_of(inputs.pop("trunk_points_m", None), inputs.pop("trunk_axis_m", None),
                                      inputs.pop("trunk_radii_m", None), options)
-        mirrored = [] if predicted_skeleton else mirrored_completions(cloud)  # the mirrors have no skeleton curve
         skeletons = completed_skeletons(cloud, radii_from_scan_only=True) if reading.diameter_from_skeleton else []
         return traits.measure_completion([inputs.pop("points_m"), *mirrored], skeletons,
                                          reading.skeleton_diameter_window_m, trunk, options=options, **inputs)
 
-    scan = scan_of(obj)
+    scan, mirrored = scan_of(obj), mirrors_of(obj)
     if scan is None:
-        return measure(obj)
-    completions = 1 if predicted_skeleton else 1 + len(mirrored_completions(obj))
-    return traits.scan_and_completion_traits(lambda: measure(scan), lambda: measure(obj), scan_first,
-                                             reading.scan_diameter_from_mm,
-                                             reading.scan_first_angle_weight_for(completions))
+        return measure(obj, mirrored)
+    return traits.scan_and_completion_traits(lambda: measure(scan, mirrors_of(scan)), lambda: measure(obj, mirrored),
+                                             scan_first, reading.scan_diameter_from_mm,
+                                             reading.scan_first_angle_weight_for(1 + len(mirrored)))
 
 
 def row_ids(obj: bpy.types.Object) -> tuple[str, str]:
