@@ -844,13 +844,13 @@ def fill_unmeasured(primary: BranchTraits, fallback: BranchTraits, primary_name:
     return merged
 
 
-def scan_first(scan: BranchTraits, measure_completion,
-               completion_angle_weight: float = SCAN_FIRST_ANGLE_WEIGHT) -> BranchTraits:
+def scan_first(scan: BranchTraits, measure_completion, completion_angle_weight: float) -> BranchTraits:
     """The scan's traits if it measures all four, else fill_unmeasured(scan, measure_completion()); either way
     the completion's diameter where it came from its model's skeleton (with_skeleton_diameter), which reads
     closer than a scan, and where both read a crotch angle, their weighted mean (blended_angle; docs/traits.md).
 
-    measure_completion () -> BranchTraits is called once; completion_angle_weight in [0, 1] (0: the scan's angle).
+    measure_completion () -> BranchTraits is called once; completion_angle_weight in [0, 1] (0: the scan's angle;
+    the mean helps only over a scan's mirrored completions, CompletionReading.scan_first_angle_weight_for).
     """
     completion = measure_completion()
     merged = scan if not scan.unmeasured() else fill_unmeasured(scan, completion)
@@ -987,7 +987,7 @@ def measure_readings(clouds_m, source: str = "readings", **measure_inputs) -> Br
 
 
 def scan_and_completion_traits(measure_scan, measure_completion, scan_is_first: bool, scan_diameter_from_mm: float,
-                               completion_angle_weight: float = SCAN_FIRST_ANGLE_WEIGHT) -> BranchTraits:
+                               completion_angle_weight: float) -> BranchTraits:
     """A completed branch's traits from its scan's and its completion's readings (each () -> BranchTraits).
 
     Scan first: scan_first(scan, completion, completion_angle_weight); else the completion's, with the scan's

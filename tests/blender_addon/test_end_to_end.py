@@ -247,7 +247,7 @@ def test_scan_first_measures_the_scan_and_takes_from_the_completion_only_its_gap
         scan_traits = measure_branch(**branch_inputs(scan, scene), options=TraitOptions())
         assert not scan_traits.unmeasured()  # the biggest branch's scan measures all: its completion gives no gap
         own_whole = measure_branch(**branch_inputs(whole, scene, predicted_skeleton=True), options=TraitOptions())
-        expected_whole = scan_first(scan_traits, lambda: own_whole)  # the angle meaned where the completion reads one
+        expected_whole = scan_first(scan_traits, lambda: own_whole, 0.0)  # one completion: the scan's angle stands
         assert rows[whole.name].notes == expected_whole.row()["notes"]
         for name in TRAITS:
             assert getattr(rows[whole.name], name) == pytest.approx(getattr(expected_whole, name), rel=1e-6)

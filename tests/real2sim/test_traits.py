@@ -456,7 +456,7 @@ def test_scan_first_reads_the_crotch_angle_as_the_weighted_mean_of_scan_and_comp
 
     scan = BranchTraits(diameter_mm=12.0, crotch_angle_deg=50.0, length_cm=40.0, height_cm=90.0)
     completion = BranchTraits(diameter_mm=10.0, crotch_angle_deg=62.0, length_cm=45.0, height_cm=91.0)
-    mean = scan_first(scan, lambda: completion)
+    mean = scan_first(scan, lambda: completion, SCAN_FIRST_ANGLE_WEIGHT)
     assert mean.crotch_angle_deg == pytest.approx((1 - SCAN_FIRST_ANGLE_WEIGHT) * 50.0 + SCAN_FIRST_ANGLE_WEIGHT * 62.0)
     assert (mean.diameter_mm, mean.length_cm, mean.height_cm) == (12.0, 40.0, 90.0)  # the rest stays the scan's
     assert mean.filled_from == {"crotch_angle_deg": "scan and completion"}
@@ -466,10 +466,10 @@ def test_scan_first_reads_the_crotch_angle_as_the_weighted_mean_of_scan_and_comp
     assert scan.crotch_angle_deg == 50.0 and scan.filled_from == {}  # untouched
     # One reading alone: the scan's angle, or the completion's for a scan that reads none.
     no_angle = BranchTraits(crotch_angle_deg=None, reasons={"crotch_angle_deg": "no trunk given"})
-    assert scan_first(scan, lambda: no_angle).crotch_angle_deg == 50.0
+    assert scan_first(scan, lambda: no_angle, SCAN_FIRST_ANGLE_WEIGHT).crotch_angle_deg == 50.0
     gap = BranchTraits(diameter_mm=12.0, crotch_angle_deg=None, length_cm=40.0, height_cm=90.0,
                        reasons={"crotch_angle_deg": "branch too short for a direction"})
-    filled = scan_first(gap, lambda: completion)
+    filled = scan_first(gap, lambda: completion, SCAN_FIRST_ANGLE_WEIGHT)
     assert filled.crotch_angle_deg == 62.0 and filled.filled_from == {"crotch_angle_deg": "completion"}
     with pytest.raises(ValueError, match="0 to 1, got 1.5"):
         blended_angle(scan, scan, completion, 1.5)
