@@ -1,7 +1,7 @@
 """Models' trait readings against the scan's on any branches of a dataset, paired, with tree-bootstrap intervals.
 
     python -m training.compare_traits --data DIR --models RUN/model.onnx [MORE.onnx ...]
-        [--split test|val|train|all] [--trees PATTERN ...] [--every N] [--views V] [--out DIR]
+        [--split test|val|train|all] [--trees PATTERN ...] [--every N] [--min-diameter-mm D] [--views V] [--out DIR]
 
 Every reading measures the same views of the same branches: the scan is the raw partial, a model
 is the median over its mirrored completions, its diameter its skeletons' for a model fitted to the
@@ -85,6 +85,13 @@ def reading_key(model: Path | None, branches: list[TestBranch], views: int, conf
                               views, asdict(config.traits), asdict(config.completion) if model is not None else None],
                              default=str).encode())
     return digest.hexdigest()
+
+
+def branches_at_least(branches: list[TestBranch], min_diameter_mm: float) -> list[TestBranch]:
+    """The branches whose true diameter (mm) is at least min_diameter_mm, in their order; all of them for 0."""
+    if min_diameter_mm <= 0:
+        return list(branches)
+    return [b for b in branches if b.truth.diameter_mm is not None and b.truth.diameter_mm >= min_diameter_mm]
 
 
 def _as_array(measurements, branches: list[TestBranch], views: int, value_of) -> np.ndarray:
@@ -266,7 +273,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--split", default="test", help=f"train, val, test or {ALL_SPLITS} (default test)")
     parser.add_argument("--trees", nargs="+", default=(), metavar="PATTERN",
                         help="read only trees whose id matches one of these shell patterns, e.g. 'tree_01[6-9]'")
-    parser.add_argument("--every", type=int, default=1, help="read every Nth branch (default 1: all)")
+    parser.add_argument("--min-diameter-mm", type=float, default=0.0, metavar="D",
+                        help="read only branches whose true diameter is at least D mm, e.g. 25 for thick limbs, which "
+                             "are rare (default 0: all)")
+    parser.add_argument("--every", type=int, default=1, help="read every Nth of those branches (default 1: all)")
     parser.add_argument("--views", type=int, help="read the first V views of each branch (default: all)")
     parser.add_argument("--budget", default="full", help="report budget whose [traits] and [completion] sections "
                         "say how branches are measured (default full)")
@@ -286,7 +296,11 @@ def main(argv: list[str] | None = None) -> int:
                 raise ComparisonError(f"{model}: its name {label!r} is taken; give each model its own folder or stem")
         if args.every < 1:
             raise ComparisonError(f"--every must be at least 1, got {args.every}")
-        branches = test_branches(args.data, config.traits, args.split, tuple(args.trees))[::args.every]
+        branches = branches_at_least(test_branches(args.data, config.traits, args.split, tuple(args.trees)),
+                                     args.min_diameter_mm)[::args.every]
+        if not branches:
+            raise ComparisonError(f"{args.data}: none of the branches read ({args.split} split) has a true diameter "
+                                  f"of at least {args.min_diameter_mm:g} mm")
         available = len(branches[0].partial_paths)
         views = available if args.views is None else args.views
         if not 1 <= views <= available:

@@ -13,7 +13,8 @@ pytest.importorskip("torch")
 pytest.importorskip("onnxruntime")
 
 from real2sim.traits import BranchTraits  # noqa: E402
-from training.compare_traits import Readings, compare, comparison_markdown, main, model_label  # noqa: E402
+from training.compare_traits import (Readings, branches_at_least, compare, comparison_markdown, main,  # noqa: E402
+                                     model_label)
 from training import sim2real_report  # noqa: E402  (the module: pytest would collect its test_branches)
 from training.sim2real_report import load_report_config  # noqa: E402
 
@@ -108,6 +109,16 @@ def test_a_readings_key_changes_with_the_files_it_reads(tmp_path):
     assert reading_key(paths["model"], [branch], 2, config) != key
 
 
+def test_thick_branches_are_chosen_by_their_true_diameter():
+    branches = [_branch("t1", 0, 24.9, 50.0), _branch("t1", 1, 25.0, None), _branch("t2", 0, 31.0, 60.0),
+                _branch("t2", 1, 12.0, 40.0)]
+    branches.append(sim2real_report.TestBranch("t2_b002", "t2", 2, np.zeros(3), [], Path("unused"), np.zeros((2, 3)),
+                                               np.ones(2), BranchTraits()))  # no true diameter: never thick
+    assert [b.sample_id for b in branches_at_least(branches, 25.0)] == ["t1_b001", "t2_b000"]
+    assert branches_at_least(branches, 0.0) == branches
+    assert branches_at_least(branches, 40.0) == []
+
+
 def test_a_models_name_is_its_run_folder():
     assert model_label(Path("runs/small_interior/model.onnx")) == "small_interior"
     assert model_label(Path("exports/r24.onnx")) == "r24"
@@ -186,6 +197,7 @@ def test_bad_arguments_are_refused_with_the_file_and_the_problem(report, tmp_pat
         (["--data", data, "--models", str(model), "--trees", "nonesuch*"], "no branches of trees nonesuch*"),
         (["--data", data, "--models", str(model), "--views", "9"], "--views must be 1 to 2"),
         (["--data", data, "--models", str(model), "--every", "0"], "--every must be at least 1"),
+        (["--data", data, "--models", str(model), "--min-diameter-mm", "500"], "a true diameter of at least 500 mm"),
     ]
     for args, message in cases:
         assert main([*args, "--out", str(tmp_path / "out")]) == 1
