@@ -84,6 +84,9 @@ TRAITS = ("diameter_mm", "crotch_angle_deg", "length_cm", "height_cm")
 # mean: the two readings' errors are nearly independent (correlation -0.09 to 0.36), so the mean reads 0.91x,
 # 0.89x and 0.74x the scan's error on the bundled model's validation, test and 20 unseen trees (weights 0.25
 # and 1/3 read within 0.05 degrees of it on validation; one completion's mean 1.13x; docs/training.md, session 45).
+# Branches of 20 mm and over, whose dense scans read the angle well, are the exception (1.14x on 159 of them,
+# session 46); keeping the scan's angle where the skeleton reads 20 mm or more cost fb36's unseen trees 0.08
+# degrees, so the mean stands for all.
 SCAN_FIRST_ANGLE_WEIGHT = 0.5
 CSV_COLUMNS = ("tree_id", "branch_id", *TRAITS, "notes")
 
