@@ -1,7 +1,7 @@
 """Models' trait readings against the scan's on any branches of a dataset, paired, with tree-bootstrap intervals.
 
     python -m training.compare_traits --data DIR --models RUN/model.onnx [MORE.onnx ...]
-        [--split test|val|train|all] [--trees PATTERN ...] [--every N] [--min-diameter-mm D] [--views V] [--out DIR]
+        [--split test|val|train|all] [--trees PATTERN ...] [--min-diameter-mm D] [--every N] [--views V] [--out DIR]
 
 Every reading measures the same views of the same branches: the scan is the raw partial, a model
 is the median over its mirrored completions, its diameter its skeletons' for a model fitted to the
