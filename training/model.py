@@ -667,25 +667,26 @@ def scan_log_spread(centres: torch.Tensor, scan: torch.Tensor, k: int) -> torch.
 
 def onto_scan_circle(centres: torch.Tensor, scan: torch.Tensor, half_length: float, reaches: tuple[float, ...],
                      iterations: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """(B, K, 3) centres, (B, N, 3) scan -> (B, K, 3) shift onto their scan circles' axes, (B, K) radius, valid.
+    """(B, K, 3) centres, (B, N, 3) scan -> (B, K, 3) shift onto their scan circles' axes, (B, K) radius, reach.
 
     Each iteration fits ops.slab_circle_fit around the centres moved so far, across the centres' own
     local axes (ops.local_axes, fixed at the start), and moves each centre with a valid fit by its shift;
-    radius and valid are the last iteration's (radius 0 where not valid). Each further reach (widening)
-    starts again from the centres, and gives its shift and radius to the centres that it fits and no
-    narrower reach did. No gradient.
+    radius is the last iteration's (0 where none fits). Each further reach (widening) starts again from the
+    centres, and gives its shift and radius to the centres that it fits and no narrower reach did. reach
+    (B, K) int64 says which: 1 + the index in reaches of the one that fitted, 0 where none did. No gradient.
     """
     with torch.no_grad():
         axes, _ = ops.local_axes(centres)
         shift, radius, valid = _onto_scan_circle_within(centres, scan, axes, half_length, reaches[0], iterations)
-        for reach in reaches[1:]:
-            wider_shift, wider_radius, wider_valid = _onto_scan_circle_within(centres, scan, axes, half_length, reach,
+        reach = valid.long()
+        for number, wider in enumerate(reaches[1:], start=2):
+            wider_shift, wider_radius, wider_valid = _onto_scan_circle_within(centres, scan, axes, half_length, wider,
                                                                               iterations)
-            taken = wider_valid & ~valid
+            taken = wider_valid & (reach == 0)
             shift = torch.where(taken.unsqueeze(-1), wider_shift, shift)
             radius = torch.where(taken, wider_radius, radius)
-            valid = valid | wider_valid
-        return shift, radius, valid
+            reach = torch.where(taken, torch.full_like(reach, number), reach)
+        return shift, radius, reach
 
 
 def _onto_scan_circle_within(centres, scan, axes, half_length: float, reach: float, iterations: int):
@@ -747,7 +748,9 @@ class SkeletonHead(nn.Module):
             nn.init.zeros_(self.radius_scale[-1].bias)
 
     def forward(self, global_feature, q, xyz, partial):
-        """(B, G), q (B, Q, D), xyz (B, Q, 3) -> skeleton (B, K, 3), radii (B, K), weights (B, Q, K), base radii (B, K).
+        """(B, G), q (B, Q, D), xyz (B, Q, 3) -> skeleton (B, K, 3), radii (B, K), weights (B, Q, K), base radii (B, K),
+        and with config.skeleton_scan_circle radius_reach (B, K) int64, onto_scan_circle's reach of the circle
+        whose radius it is (0: the head's), else None.
 
         partial (B, N, 3), the input scan, is read only with config.skeleton_radius_scan_neighbours,
         config.skeleton_radius_scan_spread or config.skeleton_scan_circle.
@@ -758,21 +761,21 @@ class SkeletonHead(nn.Module):
         if self.centre_offset is not None:
             features = torch.cat([self._pooled_features(global_feature, q, weights), skeleton], dim=-1)
             skeleton = skeleton + self.CENTRE_OFFSET_LIMIT * torch.tanh(self.centre_offset(features))
-        circle_valid = None
+        circle_reach = None
         if self.scan_circle:
             half_length, reaches, iterations = self.scan_circle_window
-            shift, circle_radius, circle_valid = onto_scan_circle(skeleton.detach(), partial.detach(), half_length,
+            shift, circle_radius, circle_reach = onto_scan_circle(skeleton.detach(), partial.detach(), half_length,
                                                                   reaches[:1] if self.training else reaches, iterations)
             skeleton = skeleton + shift
         nearest = ops.square_distances(xyz, skeleton).amin(dim=-1).clamp_min(1e-12).sqrt()  # B Q
         base = (weights.transpose(1, 2) @ nearest.unsqueeze(-1)).squeeze(-1)
         if self.radius_scale is None:
-            return skeleton, base, weights, base
+            return skeleton, base, weights, base, None
         fixed = base.detach()
         radii = fixed * self._radius_factor(global_feature, q, skeleton.detach(), weights.detach(), fixed, partial)
-        if circle_valid is not None:
-            radii = torch.where(circle_valid, circle_radius, radii)
-        return skeleton, radii, weights, base
+        if circle_reach is not None:
+            radii = torch.where(circle_reach > 0, circle_radius, radii)
+        return skeleton, radii, weights, base, circle_reach
 
     @staticmethod
     def _pooled_features(global_feature, q, weights):
@@ -808,7 +811,9 @@ class BranchCompletionModel(nn.Module):
     forward(partial (B, N, 3) normalised) returns:
       coarse (B, Q, 3), dense (B, dense_points, 3): the Q * S generated points, then, with
       config.dense_keeps_input, the N input points; with config.skeleton also skeleton (B, K, 3),
-      skeleton_radii (B, K), skeleton_weights (B, Q, K: softmax over the Q coarse points).
+      skeleton_radii (B, K), skeleton_weights (B, Q, K: softmax over the Q coarse points), and with
+      config.skeleton_scan_circle skeleton_radius_reach (B, K) int64: which reach's scan circle gave the
+      radius (onto_scan_circle: 1 the trained reach, 2... the wider ones), 0 where it is the head's estimate.
     In training mode with denoise_queries D > 0 it also returns:
       denoise_centres (B, D, 3): the jittered FPS input points used as extra queries;
       denoise_pred (B, D * S, 3): the dense head's S points around each of them;
@@ -921,8 +926,10 @@ class BranchCompletionModel(nn.Module):
         """Skeleton branch: queries -> decoder -> Point2Skeleton head."""
         queries = self.skeleton_query_generator(global_feature, coarse) * scores
         q = self.skeleton_decoder(queries, coarse, memory, memory_xyz)
-        skeleton, radii, weights, base = self.skeleton_head(global_feature, q, coarse, partial)
+        skeleton, radii, weights, base, radius_reach = self.skeleton_head(global_feature, q, coarse, partial)
         out = {"skeleton": skeleton, "skeleton_radii": radii, "skeleton_weights": weights}
+        if radius_reach is not None:
+            out["skeleton_radius_reach"] = radius_reach
         if self.training and self.config.skeleton_radius_head:
             out["skeleton_base_radii"] = base
         return out

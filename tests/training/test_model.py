@@ -393,8 +393,8 @@ def test_onto_scan_circle_moves_centres_a_radius_off_a_half_scanned_branch_onto_
     for radius in (0.01, 0.03):
         z = torch.linspace(-0.1, 0.1, 21)
         centres = torch.stack([torch.zeros_like(z), torch.full_like(z, radius), z], -1)[None]
-        shift, fitted, valid = onto_scan_circle(centres, _half_branch_scan(radius), 0.01, (0.06,), 2)
-        assert valid.all()
+        shift, fitted, reach = onto_scan_circle(centres, _half_branch_scan(radius), 0.01, (0.06,), 2)
+        assert (reach == 1).all()
         moved = centres + shift
         assert moved[0, :, :2].norm(dim=-1).amax() < 0.05 * radius
         torch.testing.assert_close(fitted, torch.full_like(fitted, radius), rtol=0.03, atol=0.0)
@@ -410,8 +410,8 @@ def test_onto_scan_circle_widens_only_for_the_centres_that_no_narrower_reach_fit
     narrow = onto_scan_circle(centres, scan, 0.01, (0.06,), 2)
     widened = onto_scan_circle(centres, scan, 0.01, (0.06, 0.12), 2)
     thick_rows, thin_rows = slice(0, 21), slice(21, 42)
-    assert not narrow[2][0, thick_rows].any() and narrow[2][0, thin_rows].all()
-    assert widened[2].all()
+    assert (narrow[2][0, thick_rows] == 0).all() and (narrow[2][0, thin_rows] == 1).all()
+    assert (widened[2][0, thick_rows] == 2).all() and (widened[2][0, thin_rows] == 1).all()  # which reach fitted
     torch.testing.assert_close(widened[1][0, thick_rows], torch.full((21,), thick), rtol=0.03, atol=0.0)
     moved = centres + widened[0]
     assert moved[0, thick_rows, :2].norm(dim=-1).amax() < 0.05 * thick
@@ -453,9 +453,12 @@ def test_skeleton_scan_circle_moves_the_centres_without_a_gradient_and_gives_the
     # Each circle's radius where one fits.
     window = (config.skeleton_scan_circle_half_length, (config.skeleton_scan_circle_reach,),
               config.skeleton_scan_circle_iterations)
-    _, circle_radius, valid = onto_scan_circle(published["skeleton"].detach(), partial, *window)
+    _, circle_radius, reach = onto_scan_circle(published["skeleton"].detach(), partial, *window)
+    valid = reach > 0
     assert valid.any()
     torch.testing.assert_close(out["skeleton_radii"][valid], circle_radius[valid])
+    assert torch.equal(out["skeleton_radius_reach"], reach)  # the model says which radii are circles'
+    assert (out["skeleton_radii"][~valid] != circle_radius[~valid]).all()
     # A slab too thin to hold a circle's points: no centre moves, and the radii are the published ones.
     thin = _model(ModelConfig.tiny(skeleton_radius_head=True, **{**SCAN_CIRCLE,
                                                                  "skeleton_scan_circle_half_length": 1e-5}))
