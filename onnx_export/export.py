@@ -10,7 +10,8 @@ scan circles with them. A setting that changes the weights is refused by the str
 The graph: input ``partial`` (batch, input_points, 3) float32 in normalised units (DESIGN 4.3;
 real2sim.normalization), outputs ``coarse`` (batch, Q, 3), ``dense`` (batch, dense_points, 3) and,
 with the skeleton branch, ``skeleton`` (batch, K, 3) and ``skeleton_radii`` (batch, K), all
-normalised; the batch dimension is dynamic. Only standard ONNX operators (the default domain),
+normalised, and where the radii are the scan's circles ``skeleton_radius_reach`` (batch, K) int64 (which
+reach fitted each, 0: the radius head's); the batch dimension is dynamic. Only standard ONNX operators (the default domain),
 opset >= 17. The checkpoint is loaded strictly (training.train.load_weights) and in eval mode.
 
 Farthest point sampling stays inside the graph: torch's TorchScript exporter unrolls its Python
@@ -42,7 +43,7 @@ import torch
 from torch import nn
 
 import real2sim
-from onnx_export.runtime import FORMAT_VERSION, INPUT_NAME, META, OUTPUT_NAMES
+from onnx_export.runtime import FORMAT_VERSION, INPUT_NAME, META, OUTPUT_NAMES, RADIUS_REACH_OUTPUT
 from real2sim.atomic import atomic_write_bytes
 from real2sim.normalization import Normalization
 
@@ -161,7 +162,7 @@ def _static_output_shapes(proto, model_config) -> None:
     """Declare the outputs' shapes (batch, count[, 3]): the tracer leaves some point dimensions symbolic."""
     m = model_config
     shapes = {"coarse": (m.queries, 3), "dense": (m.dense_points, 3), "skeleton": (m.skeleton_points, 3),
-              "skeleton_radii": (m.skeleton_points,)}
+              "skeleton_radii": (m.skeleton_points,), RADIUS_REACH_OUTPUT: (m.skeleton_points,)}
     for output in proto.graph.output:
         dims = output.type.tensor_type.shape.dim
         tail = shapes[output.name]
@@ -185,6 +186,8 @@ def export_checkpoint(checkpoint: Path, out: Path, opset: int = DEFAULT_OPSET, d
     config, model, state = load_model(checkpoint, model_settings)
     fingerprint = training_data_fingerprint(_data_folder(state, data))
     outputs = OUTPUT_NAMES if config.model.skeleton else OUTPUT_NAMES[:2]
+    if config.model.skeleton and config.model.skeleton_scan_circle:
+        outputs = (*outputs, RADIUS_REACH_OUTPUT)  # so a reading can tell the circles' radii from the head's
     wrapper = _Outputs(model, outputs).eval()
     # Any cloud will do for tracing (the eval forward has no data-dependent control flow):
     # points in the unit ball, as normalised partials are.

@@ -47,15 +47,20 @@ from real2sim.traits import SCAN_FIRST_ANGLE_WEIGHT
 
 __all__ = [
     "BranchCompleter", "BranchCompletion", "InvalidPointsError", "ModelCompatibilityError", "FORMAT_VERSION",
-    "SUPPORTED_FORMAT_VERSIONS", "MIN_POINTS", "INPUT_NAME", "OUTPUT_NAMES", "META", "REQUIRED_METADATA",
-    "MIRRORS", "CompletionReading", "default_model_path",
+    "SUPPORTED_FORMAT_VERSIONS", "MIN_POINTS", "INPUT_NAME", "OUTPUT_NAMES", "RADIUS_REACH_OUTPUT", "META",
+    "REQUIRED_METADATA", "MIRRORS", "CompletionReading", "default_model_path",
 ]
 
-FORMAT_VERSION = 1  # of the exported graph's interface and metadata; bump when either changes
-SUPPORTED_FORMAT_VERSIONS = frozenset({1})
+# Of the exported graph's interface and metadata; bump when either changes. 2: a model whose skeleton radii are
+# the scan's circles also outputs RADIUS_REACH_OUTPUT; version 1 models read as before, without it.
+FORMAT_VERSION = 2
+SUPPORTED_FORMAT_VERSIONS = frozenset({1, 2})
 MIN_POINTS = 16  # fewer points say nothing about a branch's shape; also the smallest kNN k in the models
 INPUT_NAME = "partial"
 OUTPUT_NAMES = ("coarse", "dense", "skeleton", "skeleton_radii")  # the last two only with the skeleton branch
+# (batch, skeleton_points) int64, after OUTPUT_NAMES, from a model whose radii are the scan's circles (format 2):
+# which reach's circle gave each radius (1 the trained reach, 2... wider ones), 0 where it is the radius head's.
+RADIUS_REACH_OUTPUT = "skeleton_radius_reach"
 DEFAULT_BATCH = 16
 # (x sign, y sign): the identity first. The bounding-box centre and radius of the normalisation
 # mirror with the cloud, so a flip of the normalised input is a flip of the metres.
@@ -100,7 +105,9 @@ class BranchCompletion:
 
     dense (dense_points, 3), coarse (coarse_points, 3); skeleton (skeleton_points, 3) and
     skeleton_radii (skeleton_points,) metres, or None for a model without the skeleton branch;
-    normalization: the partial's :class:`~real2sim.normalization.Normalization` that was applied.
+    normalization: the partial's :class:`~real2sim.normalization.Normalization` that was applied;
+    skeleton_radius_reach (skeleton_points,) int64, which reach's scan circle gave each radius (0: the
+    radius head's), or None for a model that does not say (RADIUS_REACH_OUTPUT).
     """
 
     dense: np.ndarray
@@ -108,6 +115,12 @@ class BranchCompletion:
     skeleton: np.ndarray | None
     skeleton_radii: np.ndarray | None
     normalization: Normalization
+    skeleton_radius_reach: np.ndarray | None = None
+
+    def skeleton_reading(self) -> tuple[np.ndarray, ...]:
+        """The skeleton as real2sim.traits.measure_completion reads it: (centres, radii), with the reaches if known."""
+        return (self.skeleton, self.skeleton_radii,
+                *(() if self.skeleton_radius_reach is None else (self.skeleton_radius_reach,)))
 
 
 @dataclass(frozen=True)
@@ -234,6 +247,11 @@ class BranchCompleter:
         # (training.model.ModelConfig.skeleton_scan_circle): radii that read a diameter (CompletionReading).
         self.skeleton_radii_from_scan = self.has_skeleton and bool(
             self.training_config.get("model", {}).get("skeleton_scan_circle", False))
+        self.has_radius_reach = RADIUS_REACH_OUTPUT in outputs
+        _require(self.has_radius_reach == (self.skeleton_radii_from_scan and version >= 2), path,
+                 f"format version {version} model {'with' if self.skeleton_radii_from_scan else 'without'} scan "
+                 f"circles, but its outputs {outputs} {'name' if self.has_radius_reach else 'lack'} "
+                 f"{RADIUS_REACH_OUTPUT!r}")
 
         inputs = self.session.get_inputs()
         _require(len(inputs) == 1 and inputs[0].name == INPUT_NAME, path,
@@ -244,13 +262,16 @@ class BranchCompleter:
                  f"metadata says {self.input_points} input points but the graph's input shape is {shape}")
         _require(not isinstance(shape[0], int) or shape[0] < 0, path,
                  f"the graph's batch dimension is fixed ({shape[0]}); export with a dynamic batch")
-        expected = list(OUTPUT_NAMES if self.has_skeleton else OUTPUT_NAMES[:2])
+        expected = [*(OUTPUT_NAMES if self.has_skeleton else OUTPUT_NAMES[:2]),
+                    *([RADIUS_REACH_OUTPUT] if self.has_radius_reach else [])]
         graph_outputs = {o.name: o.shape for o in self.session.get_outputs()}
         _require(outputs == expected and set(expected) <= set(graph_outputs), path,
                  f"outputs {sorted(graph_outputs)} (metadata {outputs}) are not {expected}")
         counts = {"coarse": (self.coarse_points, 3), "dense": (self.dense_points, 3)}
         if self.has_skeleton:
             counts.update(skeleton=(self.skeleton_points, 3), skeleton_radii=(self.skeleton_points,))
+        if self.has_radius_reach:
+            counts[RADIUS_REACH_OUTPUT] = (self.skeleton_points,)
         for name, tail in counts.items():
             got = tuple(graph_outputs[name][1:])
             _require(got == tail,
@@ -279,11 +300,11 @@ class BranchCompleter:
         return norm.apply(resampled).astype(np.float32), norm
 
     def run_normalised(self, partial: np.ndarray) -> dict[str, np.ndarray]:
-        """The raw graph: normalised (B, input_points, 3) float32 -> {output name: (B, ...) float32}."""
+        """The raw graph: normalised (B, input_points, 3) float32 -> {output name: (B, ...)}, float32 but the reach."""
         partial = np.ascontiguousarray(partial, dtype=np.float32)
         if partial.ndim != 3 or partial.shape[1:] != (self.input_points, 3):
             raise InvalidPointsError(f"normalised input must be (B, {self.input_points}, 3), got {partial.shape}")
-        names = [o.name for o in self.session.get_outputs() if o.name in OUTPUT_NAMES]
+        names = [o.name for o in self.session.get_outputs() if o.name in (*OUTPUT_NAMES, RADIUS_REACH_OUTPUT)]
         return dict(zip(names, self.session.run(names, {INPUT_NAME: partial})))
 
     def complete(self, points_m, seed: int = 0, mirror: tuple[int, int] = MIRRORS[0]) -> BranchCompletion:
@@ -325,7 +346,9 @@ class BranchCompleter:
                     skeleton=back("skeleton") if self.has_skeleton else None,
                     skeleton_radii=(norm.invert_radii(outputs["skeleton_radii"][row].astype(np.float64))
                                     if self.has_skeleton else None),
-                    normalization=norm))
+                    normalization=norm,
+                    skeleton_radius_reach=(outputs[RADIUS_REACH_OUTPUT][row].astype(np.int64)
+                                           if self.has_radius_reach else None)))
         return results
 
     def __repr__(self) -> str:

@@ -16,8 +16,8 @@ ort = pytest.importorskip("onnxruntime")
 torch = pytest.importorskip("torch")
 
 from onnx_export.export import ExportError, export_checkpoint, load_model, main, training_data_fingerprint  # noqa: E402
-from onnx_export.runtime import (META, MIN_POINTS, MIRRORS, BranchCompleter, InvalidPointsError,  # noqa: E402
-                                 ModelCompatibilityError)
+from onnx_export.runtime import (FORMAT_VERSION, META, MIN_POINTS, MIRRORS, RADIUS_REACH_OUTPUT,  # noqa: E402
+                                 BranchCompleter, InvalidPointsError, ModelCompatibilityError)
 from real2sim.normalization import NORMALIZATION_METHOD, normalization_from_partial  # noqa: E402
 from real2sim.sampling import resample_indices  # noqa: E402
 from onnx_helpers import branch_cloud, export_random_model  # noqa: E402
@@ -163,6 +163,45 @@ def test_parity_with_centres_moved_onto_scan_circles(tmp_path):
     assert (centres - published).abs().amax() > 0.01  # the circles moved the exported centres
     plain, matched = parity(checkpoint, path, 2)
     assert matched < PARITY, (plain, matched)
+    # Which radii are the circles': the graph says so exactly as torch does, and the completion carries it.
+    _, model, _ = load_model(checkpoint)
+    x = normalised_inputs(model.config.input_points, 2)
+    with torch.no_grad():
+        eager_reach = model(torch.from_numpy(x))[RADIUS_REACH_OUTPUT].numpy()
+    completer = BranchCompleter(path)
+    assert completer.has_radius_reach
+    np.testing.assert_array_equal(completer.run_normalised(x)[RADIUS_REACH_OUTPUT], eager_reach)
+    assert (eager_reach == 1).any() and set(np.unique(eager_reach)) <= {0, 1}  # one reach: fitted or the head's
+    reach = completer.complete(branch_cloud()).skeleton_radius_reach
+    assert reach.dtype == np.int64 and reach.shape == (completer.skeleton_points,)
+
+
+def _without_reach_output(path: Path, folder: Path, format_version: str) -> Path:
+    """A copy of an exported scan-circle model without its reach output, as format version format_version says."""
+    proto = onnx.load(str(path))
+    kept = [o for o in proto.graph.output if o.name != RADIUS_REACH_OUTPUT]
+    del proto.graph.output[:]
+    proto.graph.output.extend(kept)
+    values = {p.key: p.value for p in proto.metadata_props}
+    values[META["outputs"]] = json.dumps([o.name for o in kept])
+    values[META["format_version"]] = format_version
+    del proto.metadata_props[:]
+    onnx.helper.set_model_props(proto, values)
+    out = folder / f"without-reach-{format_version}.onnx"
+    onnx.save(proto, str(out))
+    return out
+
+
+def test_a_format_1_model_with_scan_circles_reads_without_the_reach(tmp_path):
+    config = _tiny_with(tmp_path, "skeleton_radius_head", skeleton_scan_circle=True,
+                        skeleton_scan_circle_half_length=0.1, skeleton_scan_circle_reach=0.3)
+    _, path = _exported_with_a_learned_head(tmp_path, config, "radius_scale")
+    old = BranchCompleter(_without_reach_output(path, tmp_path, "1"))
+    assert old.skeleton_radii_from_scan and not old.has_radius_reach
+    completion = old.complete(branch_cloud())
+    assert completion.skeleton_radius_reach is None and completion.skeleton_radii.shape == (old.skeleton_points,)
+    with pytest.raises(ModelCompatibilityError, match=f"lack '{RADIUS_REACH_OUTPUT}'"):
+        BranchCompleter(_without_reach_output(path, tmp_path, "2"))
 
 
 def _peak_skeleton_weights(checkpoint: Path) -> None:
@@ -257,7 +296,7 @@ def test_metadata_round_trip(tiny_export):
     completer = BranchCompleter(path)
     assert completer.metadata == props
     assert props[META["normalization"]] == NORMALIZATION_METHOD
-    assert props[META["format_version"]] == "1"
+    assert props[META["format_version"]] == str(FORMAT_VERSION) == "2"
     assert json.loads(props[META["training_config"]]) == json.loads(json.dumps(config.to_dict()))
     assert completer.training_config == state["config"] | {"source": state["config"]["source"]}
     assert props[META["variant"]] == "joint-gsv" == completer.variant
@@ -321,7 +360,7 @@ def edited_copy(path: Path, folder: Path, changes: dict[str, str | None]) -> Pat
 
 
 @pytest.mark.parametrize("changes, reason", [
-    ({"format_version": "2"}, "format version 2 is not supported"),
+    ({"format_version": "3"}, "format version 3 is not supported"),
     ({"input_points": "2048"}, "2048 input points but the graph's input shape"),
     ({"normalization": "centroid_unit_sphere"}, "normalisation 'centroid_unit_sphere'"),
     ({"dense_points": "16384"}, "output dense has shape"),
