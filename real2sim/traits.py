@@ -913,13 +913,19 @@ def scan_diameter_if_thick(completion: BranchTraits, measure_scan, from_mm: floa
 
 
 def skeleton_diameter_mm(centres_m: np.ndarray, radii_m: np.ndarray, trunk: TrunkAxis | None,
-                         window_m: tuple[float, float]) -> float | None:
+                         window_m: tuple[float, float], radius_reach: np.ndarray | None = None) -> float | None:
     """2 x the median radius (mm) of the skeleton centres (S, 3) with radii (S,) metres lying window_m beyond the trunk.
 
     A centre's place is its distance from the trunk's axis less the trunk's radius there, so the
     window starts where the branch leaves the trunk's surface, where the true diameter is defined
     (real2sim.reference_traits). The centres' order does not matter. None without a trunk with radii,
     or when no centre with a positive radius lies in the window.
+
+    radius_reach (S,) int, where the model says which of its scan-circle reaches gave each radius (0: its
+    radius head's; onnx_export.runtime.RADIUS_REACH_OUTPUT): only the window's centres of the narrowest
+    reach that fits any of them count, all of them where none fits. The trained reach's circles read a
+    diameter within a millimetre, the wider ones take in neighbouring points (2-12 mm thick) and the
+    head's estimates read thick limbs up to 14 mm thin (docs/training.md, session 47).
     """
     if trunk is None or len(trunk.centres_m) == 0:
         return None
@@ -930,7 +936,17 @@ def skeleton_diameter_mm(centres_m: np.ndarray, radii_m: np.ndarray, trunk: Trun
         return None
     beyond_surface = _trunk_distance(trunk, centres) - trunk_radii
     inside = (beyond_surface >= window_m[0]) & (beyond_surface <= window_m[1]) & np.isfinite(radii) & (radii > 0)
+    if radius_reach is not None:
+        inside = _of_narrowest_reach(inside, np.asarray(radius_reach).reshape(-1))
     return 2000.0 * float(np.median(radii[inside])) if inside.any() else None
+
+
+def _of_narrowest_reach(inside: np.ndarray, radius_reach: np.ndarray) -> np.ndarray:
+    """The mask (S,) of the centres inside whose reach is the narrowest fitted one among them; inside where none is."""
+    if len(radius_reach) != len(inside):
+        raise ValueError(f"{len(inside)} skeleton centres but {len(radius_reach)} radius reaches")
+    fitted = radius_reach[inside & (radius_reach > 0)]
+    return inside & (radius_reach == fitted.min()) if len(fitted) else inside
 
 
 def with_skeleton_diameter(traits: BranchTraits, skeleton_diameters_mm, source: str = "skeletons") -> BranchTraits:
@@ -1006,13 +1022,14 @@ def measure_completion(clouds_m, skeletons, window_m: tuple[float, float], trunk
                        source: str = "mirrored completions", **measure_inputs) -> BranchTraits:
     """measure_readings of one branch's clouds (N_i, 3) m along trunk; the diameter its skeletons' where they read one.
 
-    skeletons: (centres (S, 3), radii (S,)) metres per completion, [] for none (a scan, or a
-    model whose radii are not the scan's circles); each reads skeleton_diameter_mm over window_m
-    beyond the trunk's surface, and with_skeleton_diameter takes their median. This is how the
+    skeletons: (centres (S, 3), radii (S,)) metres per completion, with the radii's reaches (S,) as a
+    third item where the model gives them, [] for none (a scan, or a model whose radii are not the
+    scan's circles); each reads skeleton_diameter_mm over window_m beyond the trunk's surface, and
+    with_skeleton_diameter takes their median. This is how the
     Blender extension and ``python -m onnx_export.complete`` read a completed branch.
     """
     measured = measure_readings(clouds_m, source, trunk_axis_m=trunk, **measure_inputs)
-    diameters = [skeleton_diameter_mm(centres, radii, trunk, window_m) for centres, radii in skeletons]
+    diameters = [skeleton_diameter_mm(*skeleton[:2], trunk, window_m, *skeleton[2:]) for skeleton in skeletons]
     return with_skeleton_diameter(measured, diameters, source)
 
 

@@ -292,8 +292,8 @@ def skeleton_diameters_mm(completer: BranchCompleter, completions: list, branche
     if not (reading.diameter_from_skeleton and completer.skeleton_radii_from_scan):
         return [None] * len(branches)
     trunks = [trunk_axis_from_centres(b.trunk_centres_m, b.trunk_radii_m) for b in branches]
-    return [skeleton_diameter_mm(c.skeleton, c.skeleton_radii, trunk, reading.skeleton_diameter_window_m)
-            for c, trunk in zip(completions, trunks)]
+    return [skeleton_diameter_mm(c.skeleton, c.skeleton_radii, trunk, reading.skeleton_diameter_window_m,
+                                 c.skeleton_radius_reach) for c, trunk in zip(completions, trunks)]
 
 
 def _traits_of(job: tuple) -> BranchTraits:

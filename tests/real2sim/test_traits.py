@@ -410,6 +410,33 @@ def test_skeleton_diameter_mm_is_twice_the_median_radius_of_the_centres_in_the_w
     assert skeleton_diameter_mm(centres, radii, None, (0.01, 0.11)) is None
 
 
+def test_skeleton_diameter_mm_reads_the_narrowest_fitted_reach_of_the_window_where_the_model_says_which():
+    from real2sim.traits import skeleton_diameter_mm, trunk_axis_from_centres
+
+    centres, radii, trunk_centres, trunk_radii = _leaning_branch_off_a_tapered_trunk()
+    trunk = trunk_axis_from_centres(trunk_centres, trunk_radii)
+    beyond = np.linalg.norm(centres[:, :2], axis=1) - np.interp(centres[:, 2], trunk_centres[:, 2], trunk_radii)
+    window = (0.01, 0.11)
+    inside = np.flatnonzero((beyond >= window[0]) & (beyond <= window[1]))
+    assert len(inside) >= 9
+    # A thick limb's window as the bundled model reads one: most radii the head's estimates (0), too thin,
+    # a few from the trained reach (1) and a wider one (2). Brute force: the median of reach 1's alone.
+    reach = np.zeros(60, dtype=np.int64)
+    reach[inside[:3]], reach[inside[3:5]] = 1, 2
+    reach[beyond > window[1]] = 1  # fitted centres outside the window do not count
+    assert skeleton_diameter_mm(centres, radii, trunk, window, reach) == pytest.approx(
+        2000.0 * np.median(radii[inside[:3]]), rel=1e-9)
+    # Without the trained reach in the window, the next narrowest; without any circle, all as before.
+    reach[inside[:3]] = 3
+    assert skeleton_diameter_mm(centres, radii, trunk, window, reach) == pytest.approx(
+        2000.0 * np.median(radii[inside[3:5]]), rel=1e-9)
+    head_only = np.where(np.isin(np.arange(60), inside), 0, 1)
+    assert skeleton_diameter_mm(centres, radii, trunk, window, head_only) == pytest.approx(
+        skeleton_diameter_mm(centres, radii, trunk, window), rel=1e-9)
+    with pytest.raises(ValueError, match="60 skeleton centres but 59 radius reaches"):
+        skeleton_diameter_mm(centres, radii, trunk, window, reach[:-1])
+
+
 def test_with_skeleton_diameter_takes_the_median_skeleton_diameter_over_the_scan_rule_and_scan_first():
     from real2sim.traits import BranchTraits, scan_diameter_if_thick, scan_first, with_skeleton_diameter
 
