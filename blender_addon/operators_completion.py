@@ -102,7 +102,7 @@ class REAL2SIM_OT_complete(SteppedOperator, bpy.types.Operator):
                                                   write_point_vectors, write_skeleton_set)
         from onnx_export.runtime import CompletionReading, InvalidPointsError
         from real2sim.cloud_units import branch_units_problem
-        from real2sim.polyline import skeleton_polyline
+        from real2sim.polyline import skeleton_order
 
         settings, scene = settings_of(context), context.scene
         clouds = selected_clouds(context)
@@ -139,13 +139,15 @@ class REAL2SIM_OT_complete(SteppedOperator, bpy.types.Operator):
             self.made.append(dense)
             if result.skeleton is not None:
                 junction = np.asarray(obj["real2sim_junction_m"], dtype=np.float64) if "real2sim_junction_m" in obj else None
-                centres, radii = skeleton_polyline(result.skeleton, result.skeleton_radii, junction)
-                curve = skeleton_curve_object(f"{obj.name}_skeleton", centres, radii, collection)
+                order = skeleton_order(result.skeleton, result.skeleton_radii, junction)
+                reach = None if result.skeleton_radius_reach is None else result.skeleton_radius_reach[order]
+                curve = skeleton_curve_object(f"{obj.name}_skeleton", result.skeleton[order],
+                                              result.skeleton_radii[order], collection, reach)
                 curve[KIND] = "skeleton"
                 curve[RADII_FROM_SCAN] = completer.skeleton_radii_from_scan
                 for number, completion in enumerate(mirrored, start=1):
                     write_skeleton_set(curve, MIRRORED_SKELETON.format(number), completion.skeleton,
-                                       completion.skeleton_radii)
+                                       completion.skeleton_radii, completion.skeleton_radius_reach)
                 dense["real2sim_skeleton"] = curve.name
                 self.made.append(curve)
             yield (index + 1) / len(clouds)

@@ -19,6 +19,10 @@ POINTS_MODIFIER = "Real2Sim points"
 COLOR_MATERIAL = "Real2Sim Attribute Color"
 RADIUS_SOCKET = "Point radius"
 DEFAULT_POINT_RADIUS_M = 0.002
+# Beside a kept skeleton (and, on its own, a skeleton curve's points): the model's reach of each radius
+# (onnx_export.runtime.RADIUS_REACH_OUTPUT), which says which radii read a diameter.
+RADIUS_REACH_SUFFIX = "_radius_reach"
+CURVE_RADIUS_REACH = "real2sim_curve" + RADIUS_REACH_SUFFIX
 
 _ATTRIBUTE_TYPES = {"b": ("BOOLEAN", "value"), "i": ("INT", "value"), "u": ("INT", "value"), "f": ("FLOAT", "value")}
 
@@ -166,9 +170,12 @@ def is_point_cloud(obj: bpy.types.Object | None) -> bool:
             and len(obj.data.edges) == 0 and len(obj.data.polygons) == 0)
 
 
-def skeleton_curve_object(name: str, centers_m: np.ndarray, radii_m: np.ndarray,
-                          collection: bpy.types.Collection) -> bpy.types.Object:
-    """A POLY curve through centres (S, 3) world metres whose point radii are radii_m (S,); bevel depth 1 = metres."""
+def skeleton_curve_object(name: str, centers_m: np.ndarray, radii_m: np.ndarray, collection: bpy.types.Collection,
+                          radius_reach: np.ndarray | None = None) -> bpy.types.Object:
+    """A POLY curve through centres (S, 3) world metres whose point radii are radii_m (S,); bevel depth 1 = metres.
+
+    radius_reach (S,) int, the model's reach of each radius in the same order, is kept on the object where given.
+    """
     centers = np.asarray(centers_m, dtype=np.float64).reshape(-1, 3)
     radii = np.asarray(radii_m, dtype=np.float64).reshape(-1)
     if len(radii) != len(centers) or len(centers) < 2:
@@ -188,13 +195,20 @@ def skeleton_curve_object(name: str, centers_m: np.ndarray, radii_m: np.ndarray,
     obj = bpy.data.objects.new(name, curve)
     obj.location = origin
     collection.objects.link(obj)
+    if radius_reach is not None:
+        reach = np.asarray(radius_reach).reshape(-1)
+        if len(reach) != len(centers):
+            raise ValueError(f"a skeleton of {len(centers)} centres, but {len(reach)} radius reaches")
+        obj[CURVE_RADIUS_REACH] = [int(r) for r in reach]
     return obj
 
 
-def write_skeleton_set(obj: bpy.types.Object, name: str, centres_m: np.ndarray, radii_m: np.ndarray) -> None:
+def write_skeleton_set(obj: bpy.types.Object, name: str, centres_m: np.ndarray, radii_m: np.ndarray,
+                       radius_reach: np.ndarray | None = None) -> None:
     """Keep a further skeleton, centres (S, 3) world metres and radii (S,), on an object: a custom property.
 
-    Stored in the object's frame, so it moves with the object; it is not drawn.
+    Stored in the object's frame, so it moves with the object; it is not drawn. radius_reach (S,) int, the
+    model's reach of each radius (onnx_export.runtime.RADIUS_REACH_OUTPUT), is kept beside it where given.
     """
     centres = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
     radii = np.asarray(radii_m, dtype=np.float64).reshape(-1)
@@ -204,15 +218,29 @@ def write_skeleton_set(obj: bpy.types.Object, name: str, centres_m: np.ndarray, 
     inverse = np.linalg.inv(np.array(obj.matrix_basis, dtype=np.float64))
     local = centres @ inverse[:3, :3].T + inverse[:3, 3]
     obj[name] = np.column_stack([local, radii]).ravel().tolist()
+    if radius_reach is not None:
+        reach = np.asarray(radius_reach).reshape(-1)
+        if len(reach) != len(centres):
+            raise ValueError(f"{len(centres)} centres but {len(reach)} radius reaches for {obj.name}")
+        obj[name + RADIUS_REACH_SUFFIX] = [int(r) for r in reach]
 
 
-def skeleton_set_world(obj: bpy.types.Object, name: str) -> tuple[np.ndarray, np.ndarray] | None:
-    """A skeleton kept by write_skeleton_set: world centres (S, 3) and radii (S,) float64, or None if there is none."""
+def skeleton_set_world(obj: bpy.types.Object, name: str) -> tuple[np.ndarray, ...] | None:
+    """A skeleton kept by write_skeleton_set: world centres (S, 3) and radii (S,) float64, with its radius reaches
+    (S,) int64 where they were kept, or None if there is none."""
     if name not in obj:
         return None
     values = np.asarray(obj[name], dtype=np.float64).reshape(-1, 4)
     matrix = np.array(obj.matrix_world, dtype=np.float64)
-    return values[:, :3] @ matrix[:3, :3].T + matrix[:3, 3], values[:, 3].copy()
+    reach = obj.get(name + RADIUS_REACH_SUFFIX)
+    return (values[:, :3] @ matrix[:3, :3].T + matrix[:3, 3], values[:, 3].copy(),
+            *(() if reach is None else (np.asarray(reach, dtype=np.int64),)))
+
+
+def curve_radius_reach(obj: bpy.types.Object) -> np.ndarray | None:
+    """The radius reaches (S,) int64 kept by skeleton_curve_object, in the curve's point order; None if none were."""
+    reach = obj.get(CURVE_RADIUS_REACH)
+    return None if reach is None else np.asarray(reach, dtype=np.int64)
 
 
 def curve_points_world(obj: bpy.types.Object) -> tuple[np.ndarray, np.ndarray]:

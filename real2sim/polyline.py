@@ -105,9 +105,17 @@ def skeleton_polyline(centres_m: np.ndarray, radii_m: np.ndarray,
     """A predicted skeleton set (S, 3)/(S,) as a polyline from its base: the end nearer the junction, else the thicker end."""
     centres = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
     radii = np.asarray(radii_m, dtype=np.float64).reshape(-1)
+    order = skeleton_order(centres, radii, junction_m)
+    return centres[order], radii[order]
+
+
+def skeleton_order(centres_m: np.ndarray, radii_m: np.ndarray, junction_m: np.ndarray | None = None) -> np.ndarray:
+    """The order (S,) that skeleton_polyline puts a skeleton set's centres (S, 3) with radii (S,) in."""
+    centres = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
+    radii = np.asarray(radii_m, dtype=np.float64).reshape(-1)
     order = order_along_curve(centres, junction_m)
     if junction_m is None and len(order) >= 4:
         tenth = max(len(order) // 10, 1)
         if radii[order[-tenth:]].mean() > radii[order[:tenth]].mean():
             order = order[::-1]
-    return centres[order], radii[order]
+    return order

@@ -376,16 +376,23 @@ def test_a_completions_diameter_is_the_median_of_its_mirrors_skeletons_beyond_th
     on_axis = trunk.centres_m[np.argmin(np.linalg.norm(trunk.centres_m - inputs["junction_m"], axis=1))]
     centres = on_axis + np.linspace(0.0, 0.3, 100)[:, None] * np.array([0.8, 0.6, 0.0])
     radii = [np.linspace(0.012, 0.004, 100) * 1.1 ** k for k in range(4)]
-    curve = skeleton_curve_object("stand_in_skeleton", centres, radii[0], scene.collection)
+    # The model's reaches: the centres nearest the trunk fitted by the trained reach, the rest the head's estimates.
+    reaches = [np.where(np.arange(100) < 25 + 2 * k, 1, 0) for k in range(4)]
+    curve = skeleton_curve_object("stand_in_skeleton", centres, radii[0], scene.collection, reaches[0])
     curve[RADII_FROM_SCAN] = True  # as Complete Branches marks a model's that fits the scan's circles
     for number in range(1, 4):
-        write_skeleton_set(curve, MIRRORED_SKELETON.format(number), centres, radii[number])
+        write_skeleton_set(curve, MIRRORED_SKELETON.format(number), centres, radii[number], reaches[number])
     obj["real2sim_skeleton"] = curve.name
     window = CompletionReading().skeleton_diameter_window_m
-    expected = [skeleton_diameter_mm(centres, r, trunk, window) for r in radii]
+    expected = [skeleton_diameter_mm(centres, r, trunk, window, reach) for r, reach in zip(radii, reaches)]
     assert all(d is not None for d in expected) and len(set(expected)) == 4
+    every_radius = [skeleton_diameter_mm(centres, r, trunk, window) for r in radii]
+    assert np.median(expected) > 1.05 * np.median(every_radius)  # only the fitted radii count
     try:
-        assert len(completed_skeletons(obj)) == 4
+        kept_skeletons = completed_skeletons(obj)
+        assert len(kept_skeletons) == 4
+        for (*_, kept_reach), reach in zip(kept_skeletons, reaches):
+            np.testing.assert_array_equal(kept_reach, reach)
         settings.traits_scan_first = False
         settings.completion_scan_diameter_from_mm = 1e-6  # the scan's rule mends the cloud's diameter only
         select([obj])
