@@ -10,9 +10,10 @@ scan circles with them. A setting that changes the weights is refused by the str
 The graph: input ``partial`` (batch, input_points, 3) float32 in normalised units (DESIGN 4.3;
 real2sim.normalization), outputs ``coarse`` (batch, Q, 3), ``dense`` (batch, dense_points, 3) and,
 with the skeleton branch, ``skeleton`` (batch, K, 3) and ``skeleton_radii`` (batch, K), all
-normalised, and where the radii are the scan's circles ``skeleton_radius_reach`` (batch, K) int64 (which
-reach fitted each, 0: the radius head's); the batch dimension is dynamic. Only standard ONNX operators (the default domain),
-opset >= 17. The checkpoint is loaded strictly (training.train.load_weights) and in eval mode.
+normalised, and where the radii are the scan's circles ``skeleton_radius_reach`` (batch, K) int64
+(which reach fitted each, 0: the radius head's); the batch dimension is dynamic. Only standard ONNX
+operators (the default domain), opset >= 17. The checkpoint is loaded strictly
+(training.train.load_weights) and in eval mode.
 
 Farthest point sampling stays inside the graph: torch's TorchScript exporter unrolls its Python
 loop into one small block of operators per sampled point (about 20k nodes for 1024 samples), which
