@@ -42,8 +42,8 @@ def test_the_bundled_rows_read_the_shipped_model_and_its_diameters_beat_the_scan
     summary = _summary(report)
     assert not (report / "models" / BUNDLED.slug).exists()  # nothing trained for it
     scan, bundled = summary[BASELINE.name], summary[f"{BUNDLED.name}, scan first"]
-    assert float(bundled["diameter_mae_mm"]) < 0.6 * float(scan["diameter_mae_mm"])  # measured 1.52 against 3.50
-    assert float(bundled["cut_recall"]) >= float(scan["cut_recall"])  # 0.75 against 0.25
+    assert float(bundled["diameter_mae_mm"]) < 0.6 * float(scan["diameter_mae_mm"])  # measured 1.58 against 3.50
+    assert float(bundled["cut_recall"]) >= float(scan["cut_recall"])  # 0.50 against 0.25
 
 
 def test_the_ground_truth_row_is_the_characterizers_floor(report):
