@@ -100,17 +100,9 @@ def order_along_curve(points_m: np.ndarray, start_near_m: np.ndarray | None = No
     return order
 
 
-def skeleton_polyline(centres_m: np.ndarray, radii_m: np.ndarray,
-                      junction_m: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """A predicted skeleton set (S, 3)/(S,) as a polyline from its base: the end nearer the junction, else the thicker end."""
-    centres = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
-    radii = np.asarray(radii_m, dtype=np.float64).reshape(-1)
-    order = skeleton_order(centres, radii, junction_m)
-    return centres[order], radii[order]
-
-
 def skeleton_order(centres_m: np.ndarray, radii_m: np.ndarray, junction_m: np.ndarray | None = None) -> np.ndarray:
-    """The order (S,) that skeleton_polyline puts a skeleton set's centres (S, 3) with radii (S,) in."""
+    """The order (S,) that makes a predicted skeleton set, centres (S, 3) with radii (S,), a polyline from its
+    base: the end nearer the junction, else the thicker end."""
     centres = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
     radii = np.asarray(radii_m, dtype=np.float64).reshape(-1)
     order = order_along_curve(centres, junction_m)

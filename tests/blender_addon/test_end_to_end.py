@@ -172,7 +172,7 @@ def test_complete_makes_completed_points_and_a_skeleton_curve_with_the_predicted
     from blender_addon.operators_traits import branch_inputs, completed_skeletons, mirrored_completions
     from headless.point_cloud_objects import curve_points_world, points_world
     from onnx_export.runtime import MIRRORS, BranchCompleter
-    from real2sim.polyline import arc_length_m, skeleton_polyline
+    from real2sim.polyline import arc_length_m, skeleton_order
 
     settings = bpy.context.scene.real2sim
     clouds = biggest_branches(2)
@@ -205,7 +205,8 @@ def test_complete_makes_completed_points_and_a_skeleton_curve_with_the_predicted
             np.testing.assert_allclose(kept_radii, mirrored.skeleton_radii, rtol=1e-6, atol=1e-9)
         # The predicted skeleton is a set: the curve orders it from the junction outward.
         junction = np.asarray(obj["real2sim_junction_m"], dtype=np.float64)
-        ordered, ordered_radii = skeleton_polyline(expected.skeleton, expected.skeleton_radii, junction)
+        order = skeleton_order(expected.skeleton, expected.skeleton_radii, junction)
+        ordered, ordered_radii = expected.skeleton[order], expected.skeleton_radii[order]
         np.testing.assert_allclose(centers, ordered, atol=1e-5)
         np.testing.assert_allclose(radii, np.maximum(ordered_radii, 0), rtol=1e-5, atol=1e-7)
         assert np.linalg.norm(centers[0] - junction) <= np.linalg.norm(centers[-1] - junction)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from real2sim.polyline import arc_length_m, order_along_curve, skeleton_polyline
+from real2sim.polyline import arc_length_m, order_along_curve, skeleton_order
 
 
 def _drooping_branch(n=100):
@@ -17,7 +17,8 @@ def _drooping_branch(n=100):
 def test_a_shuffled_branch_comes_back_in_order_from_its_base():
     centres, radii = _drooping_branch()
     shuffle = np.random.default_rng(3).permutation(len(centres))
-    ordered, ordered_radii = skeleton_polyline(centres[shuffle], radii[shuffle])
+    order = skeleton_order(centres[shuffle], radii[shuffle])
+    ordered, ordered_radii = centres[shuffle][order], radii[shuffle][order]
     np.testing.assert_allclose(ordered, centres)  # the thicker end first: the base
     np.testing.assert_allclose(ordered_radii, radii)
     assert arc_length_m(ordered)[-1] < 1.01 * arc_length_m(centres)[-1]
@@ -25,8 +26,8 @@ def test_a_shuffled_branch_comes_back_in_order_from_its_base():
 
 def test_the_junction_decides_the_start_over_the_radii():
     centres, radii = _drooping_branch()
-    ordered, _ = skeleton_polyline(centres[::-1], radii[::-1] * 0 + 0.01, junction_m=centres[-1] + 0.01)
-    np.testing.assert_allclose(ordered[0], centres[-1])
+    order = skeleton_order(centres[::-1], radii[::-1] * 0 + 0.01, junction_m=centres[-1] + 0.01)
+    np.testing.assert_allclose(centres[::-1][order][0], centres[-1])
 
 
 def test_tiny_inputs():

@@ -419,8 +419,8 @@ def test_skeleton_diameter_mm_reads_the_narrowest_fitted_reach_of_the_window_whe
     window = (0.01, 0.11)
     inside = np.flatnonzero((beyond >= window[0]) & (beyond <= window[1]))
     assert len(inside) >= 9
-    # A thick limb's window as the bundled model reads one: most radii the head's estimates (0), too thin,
-    # a few from the trained reach (1) and a wider one (2). Brute force: the median of reach 1's alone.
+    # A window as the bundled model gives a thick limb's: most radii the head's estimates (0), a few the
+    # trained reach's circles (1) and a wider reach's (2). Brute force: the median of reach 1's alone.
     reach = np.zeros(60, dtype=np.int64)
     reach[inside[:3]], reach[inside[3:5]] = 1, 2
     reach[beyond > window[1]] = 1  # fitted centres outside the window do not count
