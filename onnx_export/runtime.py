@@ -140,7 +140,8 @@ class CompletionReading:
     # (docs/training.md, session 40).
     scan_diameter_from_mm: float = 15.0
     # The diameter: 2 x the median radius of the model's skeleton centres that lie skeleton_diameter_window_m
-    # beyond the trunk's surface (real2sim.traits.skeleton_diameter_mm), the median over the mirrors, for a
+    # beyond the trunk's surface (real2sim.traits.skeleton_diameter_mm; of those, the narrowest scan-circle
+    # reach's where the model says which, session 47), the median over the mirrors, for a
     # model whose radii are the scan's circles (BranchCompleter.skeleton_radii_from_scan; a radius head's read
     # 3-5 mm off, session 17); the completed cloud's where the model has no such skeleton, the trunk is not
     # known or no centre lies there. It read 0.52x, 0.66x and 0.66x the scan's error on validation at three
