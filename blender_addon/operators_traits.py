@@ -59,7 +59,7 @@ def mirrored_completions(obj: bpy.types.Object) -> list[np.ndarray]:
 
 
 def completed_skeletons(obj: bpy.types.Object, radii_from_scan_only: bool = False) -> list[tuple[np.ndarray, ...]]:
-    """The skeletons (world centres (S, 3), radii (S,), and the radii's reaches (S,) where the model gave them) of a
+    """The skeletons (world centres (S, 3), radii (S,), the radii's reaches (S,) or None where the model gave none) of a
     completed cloud and of its mirrors' completions, as Complete Branches kept them on its skeleton curve; []
     without one, or, with radii_from_scan_only, when the model's radii were not the scan's circles."""
     from headless.point_cloud_objects import curve_points_world, curve_radius_reach, skeleton_set_world
@@ -71,8 +71,7 @@ def completed_skeletons(obj: bpy.types.Object, radii_from_scan_only: bool = Fals
         return []
     if radii_from_scan_only and not curve.get(RADII_FROM_SCAN, False):
         return []
-    reach = curve_radius_reach(curve)
-    found = [(*curve_points_world(curve), *(() if reach is None else (reach,)))]
+    found = [(*curve_points_world(curve), curve_radius_reach(curve))]
     while (skeleton := skeleton_set_world(curve, MIRRORED_SKELETON.format(len(found)))) is not None:
         found.append(skeleton)
     return found

@@ -196,10 +196,7 @@ def skeleton_curve_object(name: str, centers_m: np.ndarray, radii_m: np.ndarray,
     obj.location = origin
     collection.objects.link(obj)
     if radius_reach is not None:
-        reach = np.asarray(radius_reach).reshape(-1)
-        if len(reach) != len(centers):
-            raise ValueError(f"a skeleton of {len(centers)} centres, but {len(reach)} radius reaches")
-        obj[CURVE_RADIUS_REACH] = [int(r) for r in reach]
+        obj[CURVE_RADIUS_REACH] = _reach_property(radius_reach, len(centers), obj.name)
     return obj
 
 
@@ -219,28 +216,36 @@ def write_skeleton_set(obj: bpy.types.Object, name: str, centres_m: np.ndarray, 
     local = centres @ inverse[:3, :3].T + inverse[:3, 3]
     obj[name] = np.column_stack([local, radii]).ravel().tolist()
     if radius_reach is not None:
-        reach = np.asarray(radius_reach).reshape(-1)
-        if len(reach) != len(centres):
-            raise ValueError(f"{len(centres)} centres but {len(reach)} radius reaches for {obj.name}")
-        obj[name + RADIUS_REACH_SUFFIX] = [int(r) for r in reach]
+        obj[name + RADIUS_REACH_SUFFIX] = _reach_property(radius_reach, len(centres), obj.name)
 
 
-def skeleton_set_world(obj: bpy.types.Object, name: str) -> tuple[np.ndarray, ...] | None:
-    """A skeleton kept by write_skeleton_set: world centres (S, 3) and radii (S,) float64, with its radius reaches
-    (S,) int64 where they were kept, or None if there is none."""
+def _reach_property(radius_reach, centres: int, owner: str) -> list[int]:
+    """Radius reaches (S,) as a custom property's list, refused unless there is one per centre."""
+    reach = np.asarray(radius_reach).reshape(-1)
+    if len(reach) != centres:
+        raise ValueError(f"{centres} centres but {len(reach)} radius reaches for {owner}")
+    return [int(r) for r in reach]
+
+
+def _reach_of(obj: bpy.types.Object, key: str) -> np.ndarray | None:
+    reach = obj.get(key)
+    return None if reach is None else np.asarray(reach, dtype=np.int64)
+
+
+def skeleton_set_world(obj: bpy.types.Object, name: str) -> tuple[np.ndarray, np.ndarray, np.ndarray | None] | None:
+    """A skeleton kept by write_skeleton_set: world centres (S, 3) and radii (S,) float64 and its radius reaches (S,)
+    int64 (None where none were kept), or None if there is none."""
     if name not in obj:
         return None
     values = np.asarray(obj[name], dtype=np.float64).reshape(-1, 4)
     matrix = np.array(obj.matrix_world, dtype=np.float64)
-    reach = obj.get(name + RADIUS_REACH_SUFFIX)
     return (values[:, :3] @ matrix[:3, :3].T + matrix[:3, 3], values[:, 3].copy(),
-            *(() if reach is None else (np.asarray(reach, dtype=np.int64),)))
+            _reach_of(obj, name + RADIUS_REACH_SUFFIX))
 
 
 def curve_radius_reach(obj: bpy.types.Object) -> np.ndarray | None:
     """The radius reaches (S,) int64 kept by skeleton_curve_object, in the curve's point order; None if none were."""
-    reach = obj.get(CURVE_RADIUS_REACH)
-    return None if reach is None else np.asarray(reach, dtype=np.int64)
+    return _reach_of(obj, CURVE_RADIUS_REACH)
 
 
 def curve_points_world(obj: bpy.types.Object) -> tuple[np.ndarray, np.ndarray]:

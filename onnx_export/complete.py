@@ -64,7 +64,8 @@ def read_completed_branch(scan_m: np.ndarray, completions: list[BranchCompletion
         return measure_branch(scan_m, trunk_axis_m=trunk, junction_m=junction_m, options=options)
 
     def measure_completions() -> BranchTraits:
-        skeletons = [c.skeleton_reading() for c in completions if c.skeleton is not None] \
+        skeletons = [(c.skeleton, c.skeleton_radii, c.skeleton_radius_reach) for c in completions
+                     if c.skeleton is not None] \
             if reading.diameter_from_skeleton and radii_from_scan else []
         return measure_completion([c.dense for c in completions], skeletons, reading.skeleton_diameter_window_m,
                                   trunk, junction_m=junction_m, options=options)

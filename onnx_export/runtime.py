@@ -117,11 +117,6 @@ class BranchCompletion:
     normalization: Normalization
     skeleton_radius_reach: np.ndarray | None = None
 
-    def skeleton_reading(self) -> tuple[np.ndarray, ...]:
-        """The skeleton as real2sim.traits.measure_completion reads it: (centres, radii), with the reaches if known."""
-        return (self.skeleton, self.skeleton_radii,
-                *(() if self.skeleton_radius_reach is None else (self.skeleton_radius_reach,)))
-
 
 @dataclass(frozen=True)
 class CompletionReading:

@@ -1022,14 +1022,14 @@ def measure_completion(clouds_m, skeletons, window_m: tuple[float, float], trunk
                        source: str = "mirrored completions", **measure_inputs) -> BranchTraits:
     """measure_readings of one branch's clouds (N_i, 3) m along trunk; the diameter its skeletons' where they read one.
 
-    skeletons: (centres (S, 3), radii (S,)) metres per completion, with the radii's reaches (S,) as a
-    third item where the model gives them, [] for none (a scan, or a model whose radii are not the
-    scan's circles); each reads skeleton_diameter_mm over window_m beyond the trunk's surface, and
+    skeletons: (centres (S, 3), radii (S,) metres, the radii's reaches (S,) or None where the model
+    does not give them) per completion, [] for none (a scan, or a model whose radii are not the scan's
+    circles); each reads skeleton_diameter_mm over window_m beyond the trunk's surface, and
     with_skeleton_diameter takes their median. This is how the
     Blender extension and ``python -m onnx_export.complete`` read a completed branch.
     """
     measured = measure_readings(clouds_m, source, trunk_axis_m=trunk, **measure_inputs)
-    diameters = [skeleton_diameter_mm(*skeleton[:2], trunk, window_m, *skeleton[2:]) for skeleton in skeletons]
+    diameters = [skeleton_diameter_mm(centres, radii, trunk, window_m, reach) for centres, radii, reach in skeletons]
     return with_skeleton_diameter(measured, diameters, source)
 
 

@@ -199,7 +199,7 @@ def test_complete_makes_completed_points_and_a_skeleton_curve_with_the_predicted
         np.testing.assert_allclose(skeletons[0][0], centers)
         np.testing.assert_allclose(skeletons[0][1], radii)
         assert curve["real2sim_radii_from_scan"] == completer.skeleton_radii_from_scan
-        for mirror, (kept_centres, kept_radii) in zip(MIRRORS[1:], skeletons[1:]):
+        for mirror, (kept_centres, kept_radii, _) in zip(MIRRORS[1:], skeletons[1:]):
             mirrored = completer.complete(points_world(obj), mirror=mirror)
             np.testing.assert_allclose(kept_centres, mirrored.skeleton, atol=1e-5)
             np.testing.assert_allclose(kept_radii, mirrored.skeleton_radii, rtol=1e-6, atol=1e-9)
