@@ -8,11 +8,13 @@ add no weights: ``--model-setting skeleton_scan_circle=true`` reads a checkpoint
 scan circles with them. A setting that changes the weights is refused by the strict load.
 
 The graph: input ``partial`` (batch, input_points, 3) float32 in normalised units (DESIGN 4.3;
-real2sim.normalization), outputs ``coarse`` (batch, Q, 3), ``dense`` (batch, dense_points, 3) and,
-with the skeleton branch, ``skeleton`` (batch, K, 3) and ``skeleton_radii`` (batch, K), all
-normalised, and where the radii are the scan's circles ``skeleton_radius_reach`` (batch, K) int64
-(which reach fitted each, 0: the radius head's); the batch dimension is dynamic. Only standard ONNX
-operators (the default domain), opset >= 17. The checkpoint is loaded strictly
+real2sim.normalization) and, for a model whose radii are the scan's circles, ``scan`` (batch,
+scan_points, 3), the cloud the circles are fitted to, normalised the same way, any number of points
+(the runtime passes the scan at full resolution); outputs ``coarse`` (batch, Q, 3), ``dense`` (batch,
+dense_points, 3) and, with the skeleton branch, ``skeleton`` (batch, K, 3) and ``skeleton_radii``
+(batch, K), all normalised, and where the radii are the scan's circles ``skeleton_radius_reach``
+(batch, K) int64 (which reach fitted each, 0: the radius head's); the batch and scan_points dimensions
+are dynamic. Only standard ONNX operators (the default domain), opset >= 17. The checkpoint is loaded strictly
 (training.train.load_weights) and in eval mode.
 
 Farthest point sampling stays inside the graph: torch's TorchScript exporter unrolls its Python
@@ -44,13 +46,14 @@ import torch
 from torch import nn
 
 import real2sim
-from onnx_export.runtime import FORMAT_VERSION, INPUT_NAME, META, OUTPUT_NAMES, RADIUS_REACH_OUTPUT
+from onnx_export.runtime import FORMAT_VERSION, INPUT_NAME, META, OUTPUT_NAMES, RADIUS_REACH_OUTPUT, SCAN_INPUT_NAME
 from real2sim.atomic import atomic_write_bytes
 from real2sim.normalization import Normalization
 
 MIN_OPSET = 17
 DEFAULT_OPSET = 17
 TRACE_BATCH = 2  # traced with 2 clouds so nothing specialises to a batch of 1
+TRACE_SCAN_POINTS = 3000  # not the partial's count, so nothing ties the scan's length to it
 
 
 class ExportError(ValueError):
@@ -64,8 +67,8 @@ class _Outputs(nn.Module):
         super().__init__()
         self.model, self.names = model, names
 
-    def forward(self, partial: torch.Tensor):
-        out = self.model(partial)
+    def forward(self, partial: torch.Tensor, scan: torch.Tensor | None = None):
+        out = self.model(partial, scan=scan)
         return tuple(out[name] for name in self.names)
 
 
@@ -176,6 +179,12 @@ def _static_output_shapes(proto, model_config) -> None:
             dim.dim_value = size
 
 
+def _unit_ball_points(count: int, generator: torch.Generator) -> torch.Tensor:
+    """(TRACE_BATCH, count, 3) random points scaled so that each cloud's farthest lies on the unit sphere."""
+    points = torch.rand(TRACE_BATCH, count, 3, generator=generator) * 2 - 1
+    return points / points.norm(dim=-1, keepdim=True).amax(dim=1, keepdim=True)
+
+
 def export_checkpoint(checkpoint: Path, out: Path, opset: int = DEFAULT_OPSET, data: Path | None = None,
                       model_settings: dict | None = None) -> ExportResult:
     """Export a checkpoint to an ONNX file (see the module docstring; model_settings: as load_model's)."""
@@ -187,22 +196,26 @@ def export_checkpoint(checkpoint: Path, out: Path, opset: int = DEFAULT_OPSET, d
     config, model, state = load_model(checkpoint, model_settings)
     fingerprint = training_data_fingerprint(_data_folder(state, data))
     outputs = OUTPUT_NAMES if config.model.skeleton else OUTPUT_NAMES[:2]
+    inputs = (INPUT_NAME,)
     if config.model.skeleton and config.model.skeleton_scan_circle:
         outputs = (*outputs, RADIUS_REACH_OUTPUT)  # so a reading can tell the circles' radii from the head's
+        inputs = (INPUT_NAME, SCAN_INPUT_NAME)
     wrapper = _Outputs(model, outputs).eval()
     # Any cloud will do for tracing (the eval forward has no data-dependent control flow):
     # points in the unit ball, as normalised partials are.
     generator = torch.Generator().manual_seed(0)
-    example = torch.rand(TRACE_BATCH, config.model.input_points, 3, generator=generator) * 2 - 1
-    example = example / example.norm(dim=-1, keepdim=True).amax(dim=1, keepdim=True)
+    examples = tuple(_unit_ball_points(count, generator)
+                     for count in (config.model.input_points, TRACE_SCAN_POINTS)[:len(inputs)])
+    dynamic_axes = {n: {0: "batch"} for n in (*inputs, *outputs)}
+    if SCAN_INPUT_NAME in inputs:
+        dynamic_axes[SCAN_INPUT_NAME] = {0: "batch", 1: "scan_points"}
     buffer = io.BytesIO()
     with torch.no_grad(), warnings.catch_warnings():
         # TracerWarnings come from the shape checks of training.ops (Python asserts on static shapes);
         # the DeprecationWarning is torch's note that the TorchScript exporter is the legacy one.
         warnings.simplefilter("ignore")
-        torch.onnx.export(wrapper, (example,), buffer, dynamo=False, opset_version=opset, input_names=[INPUT_NAME],
-                          output_names=list(outputs), dynamic_axes={n: {0: "batch"} for n in (INPUT_NAME, *outputs)},
-                          do_constant_folding=True)
+        torch.onnx.export(wrapper, examples, buffer, dynamo=False, opset_version=opset, input_names=list(inputs),
+                          output_names=list(outputs), dynamic_axes=dynamic_axes, do_constant_folding=True)
     proto = onnx.load_model_from_string(buffer.getvalue())
     foreign = sorted({n.domain for n in proto.graph.node if n.domain not in ("", "ai.onnx")})
     if foreign:

@@ -17,6 +17,9 @@ What happens to a cloud (the same rules as training, DESIGN 4.3):
 3. normalised with :func:`real2sim.normalization.normalization_from_partial` of the resampled cloud
    (the partial alone), run, and the outputs inverted to metres (radii scaled only). Outputs are
    float64, since an input frame may lie far from the origin (georeferenced scans).
+4. for a format 3 model whose skeleton radii are the scan's circles, the cloud itself (at most
+   :data:`MAX_SCAN_POINTS`, a seeded random subset of more), normalised the same way, is its second input
+   :data:`SCAN_INPUT_NAME`: the circles are fitted to every point, not to the resample.
 
 ``mirror`` = (sx, sy) completes the cloud mirrored in x and / or y (signs of :data:`MIRRORS`, the
 group training's augmentation draws from; z, up, is never flipped) and mirrors the outputs back.
@@ -47,16 +50,30 @@ from real2sim.traits import SCAN_FIRST_ANGLE_WEIGHT
 
 __all__ = [
     "BranchCompleter", "BranchCompletion", "InvalidPointsError", "ModelCompatibilityError", "FORMAT_VERSION",
-    "SUPPORTED_FORMAT_VERSIONS", "MIN_POINTS", "INPUT_NAME", "OUTPUT_NAMES", "RADIUS_REACH_OUTPUT", "META",
+    "SUPPORTED_FORMAT_VERSIONS", "MIN_POINTS", "INPUT_NAME", "SCAN_INPUT_NAME", "MAX_SCAN_POINTS", "OUTPUT_NAMES",
+    "RADIUS_REACH_OUTPUT", "META",
     "REQUIRED_METADATA", "MIRRORS", "CompletionReading", "default_model_path",
 ]
 
 # Of the exported graph's interface and metadata; bump when either changes. 2: a model whose skeleton radii are
-# the scan's circles also outputs RADIUS_REACH_OUTPUT; version 1 models read as before, without it.
-FORMAT_VERSION = 2
-SUPPORTED_FORMAT_VERSIONS = frozenset({1, 2})
+# the scan's circles also outputs RADIUS_REACH_OUTPUT; 3: such a model also takes SCAN_INPUT_NAME. Version 1 and
+# 2 models read as before, without them.
+FORMAT_VERSION = 3
+SUPPORTED_FORMAT_VERSIONS = frozenset({1, 2, 3})
 MIN_POINTS = 16  # fewer points say nothing about a branch's shape; also the smallest kNN k in the models
 INPUT_NAME = "partial"
+# (batch, scan_points, 3) float32, normalised as INPUT_NAME, of a format 3 model whose radii are the scan's
+# circles: the cloud they are fitted to. The scan itself, not its resample to input_points, so that each circle
+# holds several times the points (session 48: the bundled model's trained reach fitted a circle at 66-77 % of
+# the diameter window's centres, against 54-66 % on the resample).
+SCAN_INPUT_NAME = "scan"
+# At most this many of a cloud's points are its scan (a random subset of more): the circle fit holds
+# (batch, skeleton_points, scan_points) arrays. At 8192, 4x the resample, a batch of 16 peaked at 0.8 GB and
+# ran 1.3-1.8x the time of the resample alone; at 16384, 1.5 GB and 1.2-2.2x (bench/bench_scan_input.py).
+MAX_SCAN_POINTS = 8192
+# Where a batch's shorter scans are padded to the longest: normalised units, far outside every circle's
+# window (the unit ball's), so a padding point weighs 0 and a cloud reads the same alone or in a batch.
+SCAN_PADDING = 1000.0
 OUTPUT_NAMES = ("coarse", "dense", "skeleton", "skeleton_radii")  # the last two only with the skeleton branch
 # (batch, skeleton_points) int64, after OUTPUT_NAMES, from a model whose radii are the scan's circles (format 2):
 # which reach's circle gave each radius (1 the trained reach, 2... wider ones), 0 where it is the radius head's.
@@ -168,6 +185,14 @@ class CompletionReading:
         object.__setattr__(self, "skeleton_diameter_window_m", (float(window[0]), float(window[1])))
 
 
+def _padded(scans: list[np.ndarray]) -> np.ndarray:
+    """(S_i, 3) scans -> (len, max S_i, 3), each padded with SCAN_PADDING points (which weigh 0 in every circle)."""
+    batch = np.full((len(scans), max(len(scan) for scan in scans), 3), SCAN_PADDING, dtype=np.float32)
+    for row, scan in enumerate(scans):
+        batch[row, :len(scan)] = scan
+    return batch
+
+
 def _require(condition: bool, path, reason: str) -> None:
     if not condition:
         raise ModelCompatibilityError(f"{path}: {reason}")
@@ -250,8 +275,15 @@ class BranchCompleter:
                  f"{RADIUS_REACH_OUTPUT!r}")
 
         inputs = self.session.get_inputs()
-        _require(len(inputs) == 1 and inputs[0].name == INPUT_NAME, path,
-                 f"graph inputs {[i.name for i in inputs]}, expected one named {INPUT_NAME!r}")
+        # The model fits its circles to the scan it is given (format 3), not to the resampled partial.
+        self.takes_scan = self.skeleton_radii_from_scan and version >= 3
+        expected_inputs = [INPUT_NAME, SCAN_INPUT_NAME] if self.takes_scan else [INPUT_NAME]
+        _require([i.name for i in inputs] == expected_inputs, path,
+                 f"graph inputs {[i.name for i in inputs]}, expected {expected_inputs}")
+        if self.takes_scan:
+            scan_shape = inputs[1].shape
+            _require(len(scan_shape) == 3 and scan_shape[2] == 3 and not isinstance(scan_shape[1], int), path,
+                     f"scan input shape {scan_shape} is not (batch, any number of points, 3)")
         shape = inputs[0].shape
         _require(len(shape) == 3 and shape[2] == 3, path, f"input shape {shape} is not (batch, points, 3)")
         _require(shape[1] == self.input_points, path,
@@ -295,13 +327,33 @@ class BranchCompleter:
         norm = normalization_from_partial(resampled)
         return norm.apply(resampled).astype(np.float32), norm
 
-    def run_normalised(self, partial: np.ndarray) -> dict[str, np.ndarray]:
-        """The raw graph: normalised (B, input_points, 3) float32 -> {output name: (B, ...)}, float32 but the reach."""
+    def prepare_scan(self, points_m, normalization: Normalization, seed: int = 0) -> np.ndarray:
+        """A checked cloud (N, 3) metres -> its scan input, normalised (S, 3) float32: every point, or a random
+        MAX_SCAN_POINTS of more (drawn from ``numpy.random.default_rng(seed)``)."""
+        a = np.asarray(points_m, dtype=np.float64)
+        if len(a) > MAX_SCAN_POINTS:
+            a = a[np.sort(np.random.default_rng(seed).choice(len(a), size=MAX_SCAN_POINTS, replace=False))]
+        return normalization.apply(a).astype(np.float32)
+
+    def run_normalised(self, partial: np.ndarray, scan: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """The raw graph: normalised (B, input_points, 3) float32 -> {output name: (B, ...)}, float32 but the reach.
+
+        scan (B, S, 3) normalised, for a model that takes one (takes_scan; padded with SCAN_PADDING where a cloud
+        has fewer): what its circles are fitted to; None: the partial itself, as in training.
+        """
         partial = np.ascontiguousarray(partial, dtype=np.float32)
         if partial.ndim != 3 or partial.shape[1:] != (self.input_points, 3):
             raise InvalidPointsError(f"normalised input must be (B, {self.input_points}, 3), got {partial.shape}")
+        feed = {INPUT_NAME: partial}
+        if self.takes_scan:
+            scan = partial if scan is None else np.ascontiguousarray(scan, dtype=np.float32)
+            if scan.ndim != 3 or scan.shape[0] != partial.shape[0] or scan.shape[2] != 3 or scan.shape[1] < 1:
+                raise InvalidPointsError(f"normalised scan must be ({partial.shape[0]}, S >= 1, 3), got {scan.shape}")
+            feed[SCAN_INPUT_NAME] = scan
+        elif scan is not None:
+            raise ValueError(f"{self.path}: this model takes no scan input (format {self.format_version})")
         names = [o.name for o in self.session.get_outputs() if o.name in (*OUTPUT_NAMES, RADIUS_REACH_OUTPUT)]
-        return dict(zip(names, self.session.run(names, {INPUT_NAME: partial})))
+        return dict(zip(names, self.session.run(names, feed)))
 
     def complete(self, points_m, seed: int = 0, mirror: tuple[int, int] = MIRRORS[0]) -> BranchCompletion:
         """Complete one partial branch (N, 3) in metres; outputs in metres in the same frame."""
@@ -334,7 +386,11 @@ class BranchCompleter:
         results: list[BranchCompletion] = []
         for start in range(0, len(prepared), int(batch_size)):
             chunk = prepared[start:start + int(batch_size)]
-            outputs = self.run_normalised(np.stack([p for p, _ in chunk]) * signs)
+            scans = None
+            if self.takes_scan:
+                scans = _padded([self.prepare_scan(cloud, norm, seed)
+                                 for cloud, (_, norm) in zip(clouds[start:start + int(batch_size)], chunk)]) * signs
+            outputs = self.run_normalised(np.stack([p for p, _ in chunk]) * signs, scans)
             for row, (_, norm) in enumerate(chunk):
                 back = lambda name: norm.invert(outputs[name][row].astype(np.float64) * signs)  # noqa: E731
                 results.append(BranchCompletion(

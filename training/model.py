@@ -747,13 +747,14 @@ class SkeletonHead(nn.Module):
             nn.init.zeros_(self.radius_scale[-1].weight)
             nn.init.zeros_(self.radius_scale[-1].bias)
 
-    def forward(self, global_feature, q, xyz, partial):
+    def forward(self, global_feature, q, xyz, partial, scan=None):
         """(B, G), q (B, Q, D), xyz (B, Q, 3) -> skeleton (B, K, 3), radii (B, K), weights (B, Q, K), base radii (B, K),
         and with config.skeleton_scan_circle radius_reach (B, K) int64, onto_scan_circle's reach of the circle
         whose radius it is (0: the head's), else None.
 
         partial (B, N, 3), the input scan, is read only with config.skeleton_radius_scan_neighbours,
-        config.skeleton_radius_scan_spread or config.skeleton_scan_circle.
+        config.skeleton_radius_scan_spread or config.skeleton_scan_circle; scan (B, S, 3), normalised as partial,
+        is what the circles are fitted to instead where given (None: partial).
         """
         expanded = global_feature.unsqueeze(1).expand(-1, q.shape[1], -1)
         weights = self.net(torch.cat([expanded, q, xyz], dim=-1)).softmax(dim=1)
@@ -764,7 +765,8 @@ class SkeletonHead(nn.Module):
         circle_reach = None
         if self.scan_circle:
             half_length, reaches, iterations = self.scan_circle_window
-            shift, circle_radius, circle_reach = onto_scan_circle(skeleton.detach(), partial.detach(), half_length,
+            circle_scan = partial if scan is None else scan
+            shift, circle_radius, circle_reach = onto_scan_circle(skeleton.detach(), circle_scan.detach(), half_length,
                                                                   reaches[:1] if self.training else reaches, iterations)
             skeleton = skeleton + shift
         nearest = ops.square_distances(xyz, skeleton).amin(dim=-1).clamp_min(1e-12).sqrt()  # B Q
@@ -864,11 +866,15 @@ class BranchCompletionModel(nn.Module):
         return jittered, target
 
     def forward(self, partial: torch.Tensor, complete: torch.Tensor | None = None,
-                denoise_points: torch.Tensor | None = None, push_out_of_tube: bool = True) -> dict[str, torch.Tensor]:
+                denoise_points: torch.Tensor | None = None, push_out_of_tube: bool = True,
+                scan: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """partial (B, N, 3) -> dict (see the class docstring); complete / denoise_points: training only.
 
         push_out_of_tube False skips config.dense_outside_skeleton's push: training steps before
         [train] dense_outside_skeleton_from_epoch, while the radii are still wrong to push onto.
+        scan (B, S, 3), normalised as partial (any S): the cloud config.skeleton_scan_circle fits its circles to,
+        where given; None fits them to partial, as training does. The runtime passes the scan at full
+        resolution, whose circles hold several times the resampled partial's points.
         """
         c = self.config
         proxy_xyz, proxy_features = self.grouper(partial)
@@ -889,7 +895,7 @@ class BranchCompletionModel(nn.Module):
         points = self.dense_head(q, query_xyz, normal=c.queries)
         out = {"coarse": coarse}
         if c.skeleton:
-            out.update(self._skeleton(global_feature, coarse, scores, memory, proxy_xyz, partial))
+            out.update(self._skeleton(global_feature, coarse, scores, memory, proxy_xyz, partial, scan))
         if c.dense_outside_skeleton and push_out_of_tube:
             points = self._pushed_out_of_tube(points, out["skeleton"], out["skeleton_radii"])
 
@@ -922,11 +928,11 @@ class BranchCompletionModel(nn.Module):
         """(B, Q, P, 3) dense points -> the same, pushed out of the (B, S, 3) centres' (B, S) radii tube."""
         return ops.push_out_of_tube(points.flatten(1, 2), centres, radii).reshape(points.shape)
 
-    def _skeleton(self, global_feature, coarse, scores, memory, memory_xyz, partial) -> dict[str, torch.Tensor]:
+    def _skeleton(self, global_feature, coarse, scores, memory, memory_xyz, partial, scan) -> dict[str, torch.Tensor]:
         """Skeleton branch: queries -> decoder -> Point2Skeleton head."""
         queries = self.skeleton_query_generator(global_feature, coarse) * scores
         q = self.skeleton_decoder(queries, coarse, memory, memory_xyz)
-        skeleton, radii, weights, base, radius_reach = self.skeleton_head(global_feature, q, coarse, partial)
+        skeleton, radii, weights, base, radius_reach = self.skeleton_head(global_feature, q, coarse, partial, scan)
         out = {"skeleton": skeleton, "skeleton_radii": radii, "skeleton_weights": weights}
         if radius_reach is not None:
             out["skeleton_radius_reach"] = radius_reach

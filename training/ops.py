@@ -547,6 +547,15 @@ def _taper(distance: Tensor) -> Tensor:
     return ((1.0 - distance) / SLAB_TAPER).clamp(0.0, 1.0)
 
 
+def _along(points: Tensor, centres: Tensor, directions: Tensor) -> Tensor:
+    """(B, N, 3) points, (B, K, 3) centres and directions -> (B, K, N) (point - centre) . direction.
+
+    As one matrix product less each centre's own projection: no (B, K, N, 3) offsets are held, which at a
+    whole scan's N are what bound the memory and the time (onnx_export.runtime.MAX_SCAN_POINTS).
+    """
+    return directions @ points.transpose(1, 2) - (directions * centres).sum(-1, keepdim=True)
+
+
 def slab_circle_fit(points: Tensor, centres: Tensor, axes: Tensor, half_length: float, reach: float,
                     min_points: int = 8) -> tuple[Tensor, Tensor, Tensor]:
     """Algebraic (Kasa) circle of the points in a slab around each centre, in the plane across its axis.
@@ -567,11 +576,10 @@ def slab_circle_fit(points: Tensor, centres: Tensor, axes: Tensor, half_length: 
     if half_length <= 0 or reach <= 0:
         raise ValueError(f"half_length and reach must be > 0, got {half_length}, {reach}")
     u, v = _plane_basis(axes)
-    rel = points.unsqueeze(1) - centres.unsqueeze(2)  # (B, K, N, 3)
-    along = (rel * axes.unsqueeze(2)).sum(-1)
     # In units of the reach, so the normal equations stay well scaled in float32.
-    x = (rel * u.unsqueeze(2)).sum(-1) / reach
-    y = (rel * v.unsqueeze(2)).sum(-1) / reach
+    along = _along(points, centres, axes)
+    x = _along(points, centres, u) / reach
+    y = _along(points, centres, v) / reach
     # Weights taper to 0 over the slab's outer fifth, so that a point on its edge does not flip the fit
     # (and torch and onnxruntime, which may round it to either side, agree).
     w = (_taper(along.abs() / half_length) * _taper(_safe_sqrt(x * x + y * y))).to(points.dtype)

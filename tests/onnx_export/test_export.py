@@ -16,8 +16,9 @@ ort = pytest.importorskip("onnxruntime")
 torch = pytest.importorskip("torch")
 
 from onnx_export.export import ExportError, export_checkpoint, load_model, main, training_data_fingerprint  # noqa: E402
-from onnx_export.runtime import (FORMAT_VERSION, META, MIN_POINTS, MIRRORS, RADIUS_REACH_OUTPUT,  # noqa: E402
-                                 BranchCompleter, InvalidPointsError, ModelCompatibilityError)
+from onnx_export.runtime import (FORMAT_VERSION, INPUT_NAME, META, MIN_POINTS, MIRRORS,  # noqa: E402
+                                 RADIUS_REACH_OUTPUT, SCAN_INPUT_NAME, BranchCompleter, InvalidPointsError,
+                                 ModelCompatibilityError)
 from real2sim.normalization import NORMALIZATION_METHOD, normalization_from_partial  # noqa: E402
 from real2sim.sampling import resample_indices  # noqa: E402
 from onnx_helpers import branch_cloud, export_random_model  # noqa: E402
@@ -176,10 +177,18 @@ def test_parity_with_centres_moved_onto_scan_circles(tmp_path):
     assert reach.dtype == np.int64 and reach.shape == (completer.skeleton_points,)
 
 
-def _without_reach_output(path: Path, folder: Path, format_version: str) -> Path:
-    """A copy of an exported scan-circle model without its reach output, as format version format_version says."""
+def _older_format(path: Path, folder: Path, format_version: str, reach: bool) -> Path:
+    """A copy of an exported scan-circle model as format format_version says, whose circles are fitted to its
+    partial (the scan input rewired to it, as before format 3), with its reach output or without it."""
     proto = onnx.load(str(path))
-    kept = [o for o in proto.graph.output if o.name != RADIUS_REACH_OUTPUT]
+    for node in proto.graph.node:
+        for position, name in enumerate(node.input):
+            if name == SCAN_INPUT_NAME:
+                node.input[position] = INPUT_NAME
+    kept_inputs = [i for i in proto.graph.input if i.name != SCAN_INPUT_NAME]
+    del proto.graph.input[:]
+    proto.graph.input.extend(kept_inputs)
+    kept = [o for o in proto.graph.output if reach or o.name != RADIUS_REACH_OUTPUT]
     del proto.graph.output[:]
     proto.graph.output.extend(kept)
     values = {p.key: p.value for p in proto.metadata_props}
@@ -187,21 +196,67 @@ def _without_reach_output(path: Path, folder: Path, format_version: str) -> Path
     values[META["format_version"]] = format_version
     del proto.metadata_props[:]
     onnx.helper.set_model_props(proto, values)
-    out = folder / f"without-reach-{format_version}.onnx"
+    out = folder / f"format-{format_version}-{'with' if reach else 'without'}-reach.onnx"
     onnx.save(proto, str(out))
     return out
 
 
-def test_a_format_1_model_with_scan_circles_reads_without_the_reach(tmp_path):
+def test_older_formats_with_scan_circles_read_as_they_were_made(tmp_path):
     config = _tiny_with(tmp_path, "skeleton_radius_head", skeleton_scan_circle=True,
                         skeleton_scan_circle_half_length=0.1, skeleton_scan_circle_reach=0.3)
     _, path = _exported_with_a_learned_head(tmp_path, config, "radius_scale")
-    old = BranchCompleter(_without_reach_output(path, tmp_path, "1"))
-    assert old.skeleton_radii_from_scan and not old.has_radius_reach
-    completion = old.complete(branch_cloud())
-    assert completion.skeleton_radius_reach is None and completion.skeleton_radii.shape == (old.skeleton_points,)
+    current = BranchCompleter(path)
+    assert current.takes_scan
+    first = BranchCompleter(_older_format(path, tmp_path, "1", reach=False))
+    assert first.skeleton_radii_from_scan and not first.has_radius_reach and not first.takes_scan
+    completion = first.complete(branch_cloud())
+    assert completion.skeleton_radius_reach is None and completion.skeleton_radii.shape == (first.skeleton_points,)
+    # Format 2: the reach, and circles fitted to the partial, as a format 3 model fits them without a scan.
+    second = BranchCompleter(_older_format(path, tmp_path, "2", reach=True))
+    assert second.has_radius_reach and not second.takes_scan
+    x = normalised_inputs(second.input_points, 2)
+    got, expected = second.run_normalised(x), current.run_normalised(x)
+    for name in (RADIUS_REACH_OUTPUT, "skeleton_radii", "skeleton"):
+        np.testing.assert_array_equal(got[name], expected[name])
+    with pytest.raises(ValueError, match="takes no scan input"):
+        second.run_normalised(x, x)
     with pytest.raises(ModelCompatibilityError, match=f"lack '{RADIUS_REACH_OUTPUT}'"):
-        BranchCompleter(_without_reach_output(path, tmp_path, "2"))
+        BranchCompleter(_older_format(path, tmp_path, "2", reach=False))
+    with pytest.raises(ModelCompatibilityError, match="graph inputs \\['partial'\\], expected"):
+        BranchCompleter(_older_format(path, tmp_path, "3", reach=True))
+
+
+def test_scan_circles_are_fitted_to_the_whole_scan_alone_or_in_a_batch(tmp_path, monkeypatch):
+    config = _tiny_with(tmp_path, "skeleton_radius_head", skeleton_scan_circle=True,
+                        skeleton_scan_circle_half_length=0.02, skeleton_scan_circle_reach=0.3)
+    checkpoint, path = _exported_with_a_learned_head(tmp_path, config, "radius_scale")
+    _peak_skeleton_weights(checkpoint)
+    export_checkpoint(checkpoint, path)
+    completer = BranchCompleter(path, threads=2)
+    cloud = branch_cloud(3000)  # many more points than the model's 256 input points
+    x, norm = completer.prepare(cloud)
+    scan = completer.prepare_scan(cloud, norm)
+    np.testing.assert_allclose(norm.invert(scan.astype(np.float64)), cloud, atol=1e-6)  # every point, in order
+    _, model, _ = load_model(checkpoint)
+    with torch.no_grad():
+        on_scan = model(torch.from_numpy(x[None]), scan=torch.from_numpy(scan[None]))
+        on_partial = model(torch.from_numpy(x[None]))
+    # More of the thin slabs hold enough points to fit on the whole scan than on its resample.
+    assert (on_scan[RADIUS_REACH_OUTPUT] > 0).sum() > (on_partial[RADIUS_REACH_OUTPUT] > 0).sum()
+    completion = completer.complete(cloud)
+    np.testing.assert_array_equal(completion.skeleton_radius_reach, on_scan[RADIUS_REACH_OUTPUT][0].numpy())
+    expected_radii = norm.invert_radii(on_scan["skeleton_radii"][0].numpy().astype(np.float64))
+    assert np.abs(completion.skeleton_radii - expected_radii).max() < PARITY * norm.scale_m
+    # Beside a shorter scan, padded to this one's length, each cloud reads as it does alone.
+    clouds = [branch_cloud(3000), branch_cloud(500, seed=1, offset=(1.0, 0.0, 0.0))]
+    for single, batched in zip([completer.complete(c) for c in clouds], completer.complete_many(clouds)):
+        np.testing.assert_array_equal(batched.skeleton_radius_reach, single.skeleton_radius_reach)
+        assert np.abs(batched.skeleton_radii - single.skeleton_radii).max() < 1e-6
+    # A scan of more than MAX_SCAN_POINTS is a reproducible random subset of its points.
+    monkeypatch.setattr("onnx_export.runtime.MAX_SCAN_POINTS", 1000)
+    subset = completer.prepare_scan(cloud, norm)
+    assert subset.shape == (1000, 3) and np.array_equal(subset, completer.prepare_scan(cloud, norm))
+    assert np.isin(subset.view("f4,f4,f4"), scan.view("f4,f4,f4")).all()
 
 
 def _peak_skeleton_weights(checkpoint: Path) -> None:
@@ -296,7 +351,7 @@ def test_metadata_round_trip(tiny_export):
     completer = BranchCompleter(path)
     assert completer.metadata == props
     assert props[META["normalization"]] == NORMALIZATION_METHOD
-    assert props[META["format_version"]] == str(FORMAT_VERSION) == "2"
+    assert props[META["format_version"]] == str(FORMAT_VERSION) == "3"
     assert json.loads(props[META["training_config"]]) == json.loads(json.dumps(config.to_dict()))
     assert completer.training_config == state["config"] | {"source": state["config"]["source"]}
     assert props[META["variant"]] == "joint-gsv" == completer.variant
@@ -360,7 +415,7 @@ def edited_copy(path: Path, folder: Path, changes: dict[str, str | None]) -> Pat
 
 
 @pytest.mark.parametrize("changes, reason", [
-    ({"format_version": "3"}, "format version 3 is not supported"),
+    ({"format_version": str(FORMAT_VERSION + 1)}, f"format version {FORMAT_VERSION + 1} is not supported"),
     ({"input_points": "2048"}, "2048 input points but the graph's input shape"),
     ({"normalization": "centroid_unit_sphere"}, "normalisation 'centroid_unit_sphere'"),
     ({"dense_points": "16384"}, "output dense has shape"),

@@ -472,6 +472,26 @@ def test_skeleton_scan_circle_moves_the_centres_without_a_gradient_and_gives_the
     torch.testing.assert_close(grad_moved, grad_published)  # the shift adds no gradient
 
 
+def test_skeleton_scan_circles_are_fitted_to_the_scan_given_else_to_the_partial():
+    config = ModelConfig.tiny(skeleton_radius_head=True, **SCAN_CIRCLE)
+    model = _spread_skeleton(_model(config)).eval()
+    partial = _cloud(2, TINY.input_points)
+    scan = _cloud(2, 5 * TINY.input_points, seed=1)  # the same branch shape, sampled five times as densely
+    with torch.no_grad():
+        alone, on_partial, on_scan = model(partial), model(partial, scan=partial), model(partial, scan=scan)
+        model.skeleton_head.scan_circle = False
+        published = model(partial)["skeleton"]
+    for name in ("skeleton", "skeleton_radii", "skeleton_radius_reach"):
+        assert torch.equal(alone[name], on_partial[name])
+    window = (config.skeleton_scan_circle_half_length, (config.skeleton_scan_circle_reach,),
+              config.skeleton_scan_circle_iterations)
+    shift, circle_radius, reach = onto_scan_circle(published, scan, *window)
+    assert torch.equal(on_scan["skeleton_radius_reach"], reach) and (reach > 0).any()
+    torch.testing.assert_close(on_scan["skeleton"], published + shift)
+    torch.testing.assert_close(on_scan["skeleton_radii"][reach > 0], circle_radius[reach > 0])
+    torch.testing.assert_close(on_scan["coarse"], alone["coarse"])  # only the circles read the scan
+
+
 def test_radius_loss_trains_the_radius_head_not_where_the_skeleton_points_sit():
     from training import losses
 
