@@ -27,14 +27,16 @@ def test_the_bundled_model_is_small_circle_at_its_last_epoch(bundled):
     shipped, recipe = bundled.training_config, load_config("small_circle").to_dict()
     checkpoint = json.loads(bundled.metadata[META["checkpoint"]])
     assert (checkpoint["stage"], checkpoint["epoch"]) == (2, recipe["train"]["epochs"])
-    # Run 52 trained before small_circle.toml named the wider windows; its export added them.
+    # Run 52 trained before small_circle.toml named the wider windows, and its export leaves them out: fitted
+    # to the whole scan, the trained window's circles read closer without them (docs/training.md, session 48).
     wider = "skeleton_scan_circle_wider_reaches"
-    assert checkpoint["model_settings"] == {wider: recipe["model"][wider]} and recipe["model"][wider]
-    assert shipped["model"] == recipe["model"] and shipped["loss"] == recipe["loss"]
+    assert checkpoint["model_settings"] == {wider: []} and recipe["model"][wider]
+    assert shipped["model"] == {**recipe["model"], wider: []} and shipped["loss"] == recipe["loss"]
     # Its own seed; and it trained an epoch at a time (--epochs) from a config whose last epoch was 20.
     same = {name for name in recipe["train"] if name not in ("seed", "epochs")}
     assert {name: shipped["train"][name] for name in same} == {name: recipe["train"][name] for name in same}
     assert bundled.skeleton_radii_from_scan  # so the report and Blender read its diameters from its skeleton
+    assert bundled.takes_scan and bundled.format_version == 3  # its circles are fitted to the whole scan
 
 
 def test_on_trees_it_never_saw_the_bundled_model_reads_diameters_closer_than_the_scan(report, bundled):
