@@ -60,7 +60,8 @@ def test_on_trees_it_never_saw_the_bundled_model_reads_diameters_closer_than_the
     truth, scan, model = map(np.asarray, (truth, scan, model))
     assert len(truth) >= 60
     scan_error, model_error = np.abs(scan - truth).mean(), np.abs(model - truth).mean()
-    assert model_error < min(0.8 * scan_error, 2.0), (model_error, scan_error)  # 1.18 mm against 2.35 (113 views)
+    # Session 46's export read 1.18 mm against the scan's 2.35 (113 views).
+    assert model_error < min(0.8 * scan_error, 2.0), (model_error, scan_error)
 
 
 def test_the_complete_command_reads_a_dataset_tree_as_the_report_does(report, bundled, tmp_path):
