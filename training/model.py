@@ -149,6 +149,13 @@ class ModelConfig:
     # with them, run 53 read validation 0.31 mm further than run 52, trained without them (session 43).
     skeleton_scan_circle_wider_reaches: tuple[float, ...] = ()
     skeleton_scan_circle_iterations: int = 2
+    # 0: each slab lies across the centre's local axis (ops.local_axes: toward its nearest other centre).
+    # > 0: across the scan's own direction within this radius of the centre (ops.scan_axes; normalised
+    # units), the local axis where too few points lie there. Why: in the diameter window the skeleton's
+    # local axes lean a median 25-27 degrees off the true branch's, the scan's within 0.1 a median 3, and a
+    # slab tilted off the axis cuts an ellipse, read thick (session 49, docs/training.md). It adds no
+    # weights, so an export can read a checkpoint trained without it (--model-setting).
+    skeleton_scan_circle_axis_radius: float = 0.0
     skeleton: bool = True
     denoise_queries: int = 64
     denoise_noise_std: float = 0.01  # AdaPoinTr's jitter on unit-sphere coordinates
@@ -198,6 +205,8 @@ class ModelConfig:
             problems.append("skeleton_scan_circle needs half_length > 0, reach > 0 and iterations >= 1, got "
                             f"{self.skeleton_scan_circle_half_length}, {self.skeleton_scan_circle_reach}, "
                             f"{self.skeleton_scan_circle_iterations}")
+        if self.skeleton_scan_circle_axis_radius < 0:
+            problems.append(f"skeleton_scan_circle_axis_radius {self.skeleton_scan_circle_axis_radius} must be >= 0")
         reaches = (self.skeleton_scan_circle_reach, *self.skeleton_scan_circle_wider_reaches)
         if any(wider <= narrower for narrower, wider in zip(reaches, reaches[1:])):
             problems.append(f"skeleton_scan_circle_wider_reaches {self.skeleton_scan_circle_wider_reaches} must "
@@ -666,17 +675,20 @@ def scan_log_spread(centres: torch.Tensor, scan: torch.Tensor, k: int) -> torch.
 
 
 def onto_scan_circle(centres: torch.Tensor, scan: torch.Tensor, half_length: float, reaches: tuple[float, ...],
-                     iterations: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                     iterations: int, axis_radius: float = 0.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(B, K, 3) centres, (B, N, 3) scan -> (B, K, 3) shift onto their scan circles' axes, (B, K) radius, reach.
 
     Each iteration fits ops.slab_circle_fit around the centres moved so far, across the centres' own
-    local axes (ops.local_axes, fixed at the start), and moves each centre with a valid fit by its shift;
+    local axes (ops.local_axes, fixed at the start; with axis_radius > 0 turned onto the scan's direction
+    within that radius of each centre, ops.scan_axes), and moves each centre with a valid fit by its shift;
     radius is the last iteration's (0 where none fits). Each further reach (widening) starts again from the
     centres, and gives its shift and radius to the centres that it fits and no narrower reach did. reach
     (B, K) int64 says which: 1 + the index in reaches of the one that fitted, 0 where none did. No gradient.
     """
     with torch.no_grad():
         axes, _ = ops.local_axes(centres)
+        if axis_radius > 0:
+            axes, _ = ops.scan_axes(scan, centres, axes, axis_radius)
         shift, radius, valid = _onto_scan_circle_within(centres, scan, axes, half_length, reaches[0], iterations)
         reach = valid.long()
         for number, wider in enumerate(reaches[1:], start=2):
@@ -733,6 +745,7 @@ class SkeletonHead(nn.Module):
         self.scan_circle_window = (config.skeleton_scan_circle_half_length,
                                    (config.skeleton_scan_circle_reach, *config.skeleton_scan_circle_wider_reaches),
                                    config.skeleton_scan_circle_iterations)
+        self.scan_circle_axis_radius = config.skeleton_scan_circle_axis_radius
         self.centre_offset = None
         if config.skeleton_centre_offset:
             self.centre_offset = mlp([config.global_dim + config.encoder_dim + 3, *config.skeleton_hidden, 3])
@@ -767,7 +780,8 @@ class SkeletonHead(nn.Module):
             half_length, reaches, iterations = self.scan_circle_window
             circle_scan = partial if scan is None else scan
             shift, circle_radius, circle_reach = onto_scan_circle(skeleton.detach(), circle_scan.detach(), half_length,
-                                                                  reaches[:1] if self.training else reaches, iterations)
+                                                                  reaches[:1] if self.training else reaches, iterations,
+                                                                  axis_radius=self.scan_circle_axis_radius)
             skeleton = skeleton + shift
         nearest = ops.square_distances(xyz, skeleton).amin(dim=-1).clamp_min(1e-12).sqrt()  # B Q
         base = (weights.transpose(1, 2) @ nearest.unsqueeze(-1)).squeeze(-1)

@@ -53,6 +53,7 @@ __all__ = [
     "nearest_neighbour",
     "neighbourhood_eigenvalues",
     "push_out_of_tube",
+    "scan_axes",
     "slab_circle_fit",
     "square_distances",
     "surface_offsets",
@@ -554,6 +555,39 @@ def _along(points: Tensor, centres: Tensor, directions: Tensor) -> Tensor:
     whole scan's N are what bound the memory and the time (onnx_export.runtime.MAX_SCAN_POINTS).
     """
     return directions @ points.transpose(1, 2) - (directions * centres).sum(-1, keepdim=True)
+
+
+def scan_axes(points: Tensor, centres: Tensor, start_axes: Tensor, radius: float, min_points: int = 8,
+              iterations: int = 8) -> tuple[Tensor, Tensor]:
+    """(B, N, 3) points, (B, K, 3) centres and unit start axes -> (B, K, 3) unit axes, (B, K) found.
+
+    Each axis is the dominant direction of the points within radius of its centre (weighted 1 but over the
+    ball's outer fifth, SLAB_TAPER): their covariance's top eigenvector, by power iteration from the start
+    axis and signed like it. Where the points weigh less than min_points (found False) the start axis is
+    kept. On a branch a ball a few diameters wide holds a piece of it longer than it is wide, whose long
+    direction is its axis. Matrix products only (no (B, K, N, 3) offsets), so it traces into an ONNX graph.
+    """
+    _check_pair(points, centres, ("points", "centres"))
+    if start_axes.shape != centres.shape:
+        raise ValueError(f"start_axes must be {tuple(centres.shape)}, got {tuple(start_axes.shape)}")
+    if radius <= 0:
+        raise ValueError(f"radius must be > 0, got {radius}")
+    w = _taper(_safe_sqrt(square_distances(centres, points)) / radius).to(points.dtype)
+    total = w.sum(-1, keepdim=True)
+    # About the centres' mean, not the origin: in metres far from it the second moments would lose the
+    # ball's covariance to float32 rounding.
+    shifted = points - centres.mean(dim=1, keepdim=True)
+    mean = (w @ shifted) / total.clamp_min(1e-12)
+    products = (shifted.unsqueeze(-1) * shifted.unsqueeze(-2)).flatten(2)  # (B, N, 9)
+    second = ((w @ products) / total.clamp_min(1e-12)).unflatten(-1, (3, 3))
+    covariance = second - mean.unsqueeze(-1) * mean.unsqueeze(-2)
+    axis = start_axes
+    for _ in range(iterations):
+        axis = (covariance @ axis.unsqueeze(-1)).squeeze(-1)
+        axis = axis / _safe_sqrt((axis * axis).sum(-1, keepdim=True)).clamp_min(1e-30)
+    axis = torch.where((axis * start_axes).sum(-1, keepdim=True) < 0, -axis, axis)
+    found = (total.squeeze(-1) >= min_points) & ((axis * axis).sum(-1) > 0.5)
+    return torch.where(found.unsqueeze(-1), axis, start_axes), found
 
 
 def slab_circle_fit(points: Tensor, centres: Tensor, axes: Tensor, half_length: float, reach: float,

@@ -177,6 +177,23 @@ def test_parity_with_centres_moved_onto_scan_circles(tmp_path):
     assert reach.dtype == np.int64 and reach.shape == (completer.skeleton_points,)
 
 
+def test_parity_with_scan_circles_across_the_scans_own_axes(tmp_path):
+    window = dict(skeleton_scan_circle=True, skeleton_scan_circle_half_length=0.1, skeleton_scan_circle_reach=0.3)
+    config = _tiny_with(tmp_path, "skeleton_radius_head", **window, skeleton_scan_circle_axis_radius=0.4)
+    checkpoint, path = _exported_with_a_learned_head(tmp_path, config, "radius_scale")
+    _peak_skeleton_weights(checkpoint)
+    export_checkpoint(checkpoint, path)
+    plain, matched = parity(checkpoint, path, 2)
+    assert matched < PARITY, (plain, matched)
+    _, model, _ = load_model(checkpoint)
+    inputs = torch.from_numpy(normalised_inputs(model.config.input_points, 2))
+    with torch.no_grad():
+        along_scan = model(inputs)["skeleton"]
+        model.skeleton_head.scan_circle_axis_radius = 0.0
+        along_skeleton = model(inputs)["skeleton"]
+    assert (along_scan - along_skeleton).abs().amax() > 1e-3  # the exported centres are the scan axes' circles'
+
+
 def _older_format(path: Path, folder: Path, format_version: str, reach: bool) -> Path:
     """A copy of an exported scan-circle model as format format_version says, whose circles are fitted to its
     partial (the scan input rewired to it, as before format 3), with its reach output or without it."""
@@ -307,6 +324,7 @@ def test_model_setting_reads_a_checkpoint_with_scan_circles(tmp_path):
     ("skeleton_scan_circle=yes", "not a TOML value"),
     ("no_such_setting=1", "unknown key"),
     ("skeleton_centre_offset=true", "missing"),  # adds weights the checkpoint lacks
+    ("skeleton_scan_circle_axis_radius=-0.1", "must be >= 0"),
 ])
 def test_model_setting_is_refused_with_its_problem(tiny_export, tmp_path, capsys, setting, problem):
     checkpoint, _ = tiny_export

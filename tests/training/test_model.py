@@ -401,6 +401,21 @@ def test_onto_scan_circle_moves_centres_a_radius_off_a_half_scanned_branch_onto_
         torch.testing.assert_close(moved[..., 2], centres[..., 2])  # only across the axis
 
 
+def test_onto_scan_circle_along_the_scans_axes_reads_a_branch_that_the_skeletons_tilted_axes_read_thick():
+    # Centres in pairs, each pair's nearest-neighbour axis leaning 35 degrees off the branch: a slab across it
+    # cuts an ellipse and reads the radius thick, a slab across the scan's own direction reads it.
+    radius = 0.02
+    z = torch.linspace(-0.1, 0.1, 11).repeat_interleave(2)
+    lean = torch.tensor([0.0, 1.0]).repeat(11) * 0.007
+    centres = torch.stack([torch.tan(torch.deg2rad(torch.tensor(35.0))) * lean, torch.zeros_like(z), z + lean], -1)[None]
+    scan = _half_branch_scan(radius, count=6000)
+    _, tilted, tilted_reach = onto_scan_circle(centres, scan, 0.01, (0.06,), 2)
+    _, along_scan, reach = onto_scan_circle(centres, scan, 0.01, (0.06,), 2, axis_radius=0.08)
+    assert (reach == 1).all() and (tilted_reach == 1).all()
+    assert tilted.mean() > 1.1 * radius
+    torch.testing.assert_close(along_scan, torch.full_like(along_scan, radius), rtol=0.03, atol=0.0)
+
+
 def test_onto_scan_circle_widens_only_for_the_centres_that_no_narrower_reach_fits():
     z = torch.linspace(-0.1, 0.1, 21)
     thick, thin = 0.08, 0.01  # a circle wider than the first reach, and one well inside it
@@ -424,9 +439,9 @@ def test_the_wider_scan_circle_reaches_are_tried_in_eval_mode_only(monkeypatch):
 
     asked = []
 
-    def recording(centres, scan, half_length, reaches, iterations):
+    def recording(centres, scan, half_length, reaches, iterations, **options):
         asked.append(tuple(reaches))
-        return onto_scan_circle(centres, scan, half_length, reaches, iterations)
+        return onto_scan_circle(centres, scan, half_length, reaches, iterations, **options)
 
     monkeypatch.setattr(model_module, "onto_scan_circle", recording)
     model = _model(ModelConfig.tiny(skeleton_radius_head=True, **SCAN_CIRCLE,

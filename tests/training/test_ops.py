@@ -714,3 +714,77 @@ def test_slab_circle_fit_rejects_too_few_points_a_flat_patch_and_bad_arguments()
         ops.slab_circle_fit(torch.zeros(1, 9, 3), torch.zeros(1, 2, 3), torch.zeros(1, 3, 3), 0.01, 0.06)
     with pytest.raises(ValueError, match="must be > 0"):
         ops.slab_circle_fit(torch.zeros(1, 9, 3), torch.zeros(1, 2, 3), torch.zeros(1, 2, 3), 0.0, 0.06)
+
+
+# ---- a branch's axis from the scan's points around a centre -------------------------------
+
+def np_scan_axis(points, centre, radius, min_points):
+    """Brute force: the top eigenvector (numpy's eigh) of the ball's weighted covariance; None if too few weigh in."""
+    weight = np.clip((1 - np.linalg.norm(points - centre, axis=1) / radius) / ops.SLAB_TAPER, 0, 1)
+    if weight.sum() < min_points:
+        return None
+    mean = weight @ points / weight.sum()
+    rel = points - mean
+    covariance = (rel * weight[:, None]).T @ rel / weight.sum()
+    return np.linalg.eigh(covariance)[1][:, -1]
+
+
+def scanned_tube(rng, radius, axis, length, count, noise):
+    """A half tube's surface (count, 3) around the line through 0 along the unit axis, with radial noise."""
+    helper = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(axis, helper)
+    u /= np.linalg.norm(u)
+    v = np.cross(axis, u)
+    angle = rng.uniform(0, np.pi, count)
+    r = radius + rng.normal(0.0, noise, count)
+    along = rng.uniform(-length / 2, length / 2, count)
+    return along[:, None] * axis + (r * np.cos(angle))[:, None] * u + (r * np.sin(angle))[:, None] * v
+
+
+@pytest.mark.parametrize("dtype", DTYPES)
+def test_scan_axes_match_numpy(dtype):
+    rng = np.random.default_rng(8)
+    axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    surface = np.vstack([scanned_tube(rng, 0.01, axis, 0.4, 3000, 0.001), rng.uniform(-0.3, 0.3, (200, 3))])
+    centres = np.array([[0.0, 0.0, 0.0], [0.05, 0.02, 0.0], [0.0, 0.6, 0.6], [-0.04, 0.07, -0.1]])
+    start = rng.normal(size=(4, 3))
+    start /= np.linalg.norm(start, axis=1, keepdims=True)
+    axes, found = ops.scan_axes(torch.from_numpy(surface[None]).to(dtype), torch.from_numpy(centres[None]).to(dtype),
+                                torch.from_numpy(start[None]).to(dtype), radius=0.08, iterations=30)
+    for k in range(len(centres)):
+        want = np_scan_axis(surface, centres[k], 0.08, 8)
+        assert bool(found[0, k]) == (want is not None)
+        got = axes[0, k].double().numpy()
+        if want is None:
+            np.testing.assert_allclose(got, start[k], atol=1e-6)
+        else:
+            assert got @ start[k] >= 0  # signed like the start
+            np.testing.assert_allclose(abs(got @ want), 1.0, atol=1e-4 if dtype == torch.float32 else 1e-9)
+    assert not bool(found[0, 2])  # no point within 8 cm of (0, 0.6, 0.6)
+
+
+def test_scan_axes_turn_a_tilted_start_onto_a_scanned_branch_far_from_the_origin():
+    # The skeleton's local axes lean 20-25 degrees off a branch's (docs/training.md, session 49); a ball three
+    # diameters wide around a centre on a noisy half-scanned branch gives its axis within a degree, in metres
+    # far from the origin too (float32, as the ONNX graph runs).
+    rng = np.random.default_rng(3)
+    axis = np.array([0.0, 0.6, 0.8])
+    origin = np.array([40.0, -25.0, 3.0])
+    for radius in (0.004, 0.01, 0.03):
+        surface = origin + scanned_tube(rng, radius, axis, 1.0, 20000, 0.0015)
+        across = np.array([[0.0, 0.0, 0.0], [radius, 0.0, 0.0], [0.0, 0.8 * radius, -0.6 * radius]])
+        centres = origin + across + np.array([0.0, 0.1, -0.2])[:, None] * axis  # a radius off the axis at most
+        start = np.array([[np.sin(a), 0.6 * np.cos(a), 0.8 * np.cos(a)] for a in np.deg2rad([25.0, -30.0, 40.0])])
+        axes, found = ops.scan_axes(torch.tensor(surface[None], dtype=torch.float32),
+                                    torch.tensor(centres[None], dtype=torch.float32),
+                                    torch.tensor(start[None], dtype=torch.float32), radius=max(0.05, 6 * radius))
+        assert found.all()
+        tilt_deg = np.degrees(np.arccos(np.clip(axes[0].double().numpy() @ axis, -1.0, 1.0)))
+        assert (tilt_deg < 1.0).all(), (radius, tilt_deg)
+
+
+def test_scan_axes_reject_bad_arguments():
+    with pytest.raises(ValueError, match="start_axes must be"):
+        ops.scan_axes(torch.zeros(1, 9, 3), torch.zeros(1, 2, 3), torch.zeros(1, 3, 3), 0.05)
+    with pytest.raises(ValueError, match="must be > 0"):
+        ops.scan_axes(torch.zeros(1, 9, 3), torch.zeros(1, 2, 3), torch.zeros(1, 2, 3), 0.0)
