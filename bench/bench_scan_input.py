@@ -1,13 +1,15 @@
 """The bundled model's circles fitted to the whole scan (format 3) against the resample alone: latency, memory.
 
-    python bench/bench_scan_input.py [--model M.onnx] [--points 2048 4096 8192] [--batches 1 16] [--threads 2]
-                                     [--repeats 3]
+    python bench/bench_scan_input.py [--model M.onnx] [--baseline-model B.onnx] [--points 2048 4096 8192]
+                                     [--batches 1 16] [--threads 2] [--repeats 3]
 
 One process, one onnxruntime session of the model (default: the bundled onnx_export/models/branch_completion.onnx). For each scan size and
 batch, the same normalised partials run twice: with the resample as the scan (what the graph computed
-before format 3, the baseline) and with the whole scan of that many points (ours). Latency: the median of
-the timed runs after one warm-up, per branch, and ours over the baseline. Memory: the process's peak
-resident set (VmHWM) after each row; it only rises, so a row that adds nothing to it needed no more.
+before format 3, the baseline) and with the whole scan of that many points (ours). With --baseline-model
+the baseline is that model (a second session) on the same whole scan instead: the cost of what one
+export's graph adds over another's. Latency: the median of the timed runs after one warm-up, per branch,
+and ours over the baseline. Memory: the process's peak resident set (VmHWM) after each row; it only
+rises, so a row that adds nothing to it needed no more.
 """
 
 from __future__ import annotations
@@ -59,24 +61,35 @@ def timed(run, repeats: int) -> float:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, default=default_model_path())
+    parser.add_argument("--baseline-model", type=Path, default=None)
     parser.add_argument("--points", type=int, nargs="+", default=[2048, 4096, MAX_SCAN_POINTS])
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 16])
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args(argv)
     completer = BranchCompleter(args.model, threads=args.threads)
-    if not completer.takes_scan:
-        print(f"{completer.path}: the model takes no scan input (format {completer.format_version})")
-        return 1
-    print(f"{completer.path.name}, {args.threads} threads; latency per branch (ms), peak resident set after the row")
-    print(f"{'scan points':>11} {'batch':>5} {'resample':>9} {'whole scan':>10} {'ratio':>6} {'peak MB':>8}")
+    baseline_completer = None
+    if args.baseline_model is not None:
+        baseline_completer = BranchCompleter(args.baseline_model, threads=args.threads)
+    for model in (completer, baseline_completer):
+        if model is not None and not model.takes_scan:
+            print(f"{model.path}: the model takes no scan input (format {model.format_version})")
+            return 1
+    baseline_name = "resample" if baseline_completer is None else "baseline"
+    against = "" if baseline_completer is None else f" against {baseline_completer.path.name}, the same scans"
+    print(f"{completer.path.name}{against}, {args.threads} threads; latency per branch (ms), peak resident set "
+          f"after the row")
+    print(f"{'scan points':>11} {'batch':>5} {baseline_name:>9} {'whole scan':>10} {'ratio':>6} {'peak MB':>8}")
     for points in args.points:
         for batch in args.batches:
             prepared = [completer.prepare(tube_scan(points, seed)) for seed in range(batch)]
             partial = np.stack([x for x, _ in prepared])
             scan = np.stack([completer.prepare_scan(tube_scan(points, seed), norm)
                              for seed, (_, norm) in enumerate(prepared)])
-            baseline = timed(lambda: completer.run_normalised(partial), args.repeats) / batch
+            if baseline_completer is None:
+                baseline = timed(lambda: completer.run_normalised(partial), args.repeats) / batch
+            else:
+                baseline = timed(lambda: baseline_completer.run_normalised(partial, scan), args.repeats) / batch
             ours = timed(lambda: completer.run_normalised(partial, scan), args.repeats) / batch
             print(f"{scan.shape[1]:>11} {batch:>5} {1000 * baseline:>9.1f} {1000 * ours:>10.1f} "
                   f"{ours / baseline:>6.2f} {peak_resident_mb():>8.0f}", flush=True)
