@@ -29,9 +29,11 @@ def test_the_bundled_model_is_small_circle_at_its_last_epoch(bundled):
     assert (checkpoint["stage"], checkpoint["epoch"]) == (2, recipe["train"]["epochs"])
     # Run 52 trained before small_circle.toml named the wider windows, and its export leaves them out: fitted
     # to the whole scan, the trained window's circles read closer without them (docs/training.md, session 48).
-    wider = "skeleton_scan_circle_wider_reaches"
-    assert checkpoint["model_settings"] == {wider: []} and recipe["model"][wider]
-    assert shipped["model"] == {**recipe["model"], wider: []} and shipped["loss"] == recipe["loss"]
+    # Its slabs lie across the scan's own direction, which it trained without (session 49).
+    settings = {"skeleton_scan_circle_wider_reaches": [], "skeleton_scan_circle_axis_radius": 0.1}
+    assert checkpoint["model_settings"] == settings and recipe["model"]["skeleton_scan_circle_wider_reaches"]
+    assert recipe["model"]["skeleton_scan_circle_axis_radius"] == 0.0
+    assert shipped["model"] == {**recipe["model"], **settings} and shipped["loss"] == recipe["loss"]
     # Its own seed; and it trained an epoch at a time (--epochs) from a config whose last epoch was 20.
     same = {name for name in recipe["train"] if name not in ("seed", "epochs")}
     assert {name: shipped["train"][name] for name in same} == {name: recipe["train"][name] for name in same}
