@@ -764,9 +764,9 @@ def test_scan_axes_match_numpy(dtype):
 
 
 def test_scan_axes_turn_a_tilted_start_onto_a_scanned_branch_far_from_the_origin():
-    # The skeleton's local axes lean 20-25 degrees off a branch's (docs/training.md, session 49); a ball three
-    # diameters wide around a centre on a noisy half-scanned branch gives its axis within a degree, in metres
-    # far from the origin too (float32, as the ONNX graph runs).
+    # The skeleton's local axes lean a median 25-27 degrees off a branch's (docs/training.md, session 49); a
+    # ball three or more diameters wide around a centre on a noisy half-scanned branch gives its axis within a
+    # degree, in metres far from the origin too (float32, as the ONNX graph runs).
     rng = np.random.default_rng(3)
     axis = np.array([0.0, 0.6, 0.8])
     origin = np.array([40.0, -25.0, 3.0])
