@@ -72,10 +72,10 @@ def completed(scene, tmp_path_factory) -> tuple[Path, Path]:
 def test_the_bundled_model_reads_a_known_branch(completed):
     good, _ = _rows(completed[0])
     assert (good["tree_id"], good["branch_id"]) == ("t0", "1")
-    assert abs(float(good["diameter_mm"]) - BRANCH_DIAMETER_MM) < 0.5  # measured 18.03
+    assert abs(float(good["diameter_mm"]) - BRANCH_DIAMETER_MM) < 0.5  # measured 17.95 (18.03 in session 48)
     assert "2 x the median skeleton radius" in good["notes"]  # the diameter is the skeleton's
-    # Scan first: the mean of the scan's angle (60.1) and the completions' (57.9; 58.8 before the circles were
-    # fitted to the whole scan, which moved the skeleton: session 48), measured 59.0.
+    # Scan first: the mean of the scan's angle (60.1) and the completions' (59.0; 57.9 in session 48, whose
+    # circles, fitted to the whole scan, moved the skeleton, and 58.8 before), measured 59.5.
     assert abs(float(good["crotch_angle_deg"]) - CROTCH_ANGLE_DEG) < 1.5
     assert abs(float(good["length_cm"]) - 100 * BRANCH_LENGTH_M) < 1.0
     assert abs(float(good["height_cm"]) - 100 * JUNCTION_M[2]) < 1.0
