@@ -195,6 +195,31 @@ def export_checkpoint(checkpoint: Path, out: Path, opset: int = DEFAULT_OPSET, d
     start = time.perf_counter()
     config, model, state = load_model(checkpoint, model_settings)
     fingerprint = training_data_fingerprint(_data_folder(state, data))
+    proto = trace_graph(config, model, opset)
+    _static_output_shapes(proto, config.model)
+    outputs = tuple(o.name for o in proto.graph.output)
+    metadata = _metadata(config, state, Path(checkpoint), outputs, fingerprint, dict(model_settings or {}))
+    del proto.metadata_props[:]
+    for key, value in metadata.items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = key, value
+    proto.producer_name, proto.producer_version = "real2sim onnx_export", real2sim.__version__
+    proto.doc_string = f"real2sim branch completion ({config.size}, {config.variant})"
+    onnx.checker.check_model(proto)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out, proto.SerializeToString())
+    return ExportResult(out, time.perf_counter() - start, len(proto.graph.node), opset, tuple(outputs), metadata)
+
+
+def trace_graph(config, model: nn.Module, opset: int = DEFAULT_OPSET):
+    """The onnx.ModelProto of a BranchCompletionModel in eval mode, traced with its config's inputs and outputs.
+
+    No metadata and no declared output shapes (export_checkpoint adds both); the weights are initializers.
+    ExportError when the graph needs an operator outside the standard domain.
+    """
+    import onnx
+
     outputs = OUTPUT_NAMES if config.model.skeleton else OUTPUT_NAMES[:2]
     inputs = (INPUT_NAME,)
     if config.model.skeleton and config.model.skeleton_scan_circle:
@@ -220,19 +245,7 @@ def export_checkpoint(checkpoint: Path, out: Path, opset: int = DEFAULT_OPSET, d
     foreign = sorted({n.domain for n in proto.graph.node if n.domain not in ("", "ai.onnx")})
     if foreign:
         raise ExportError(f"the exported graph uses non-standard operator domains {foreign}")
-    _static_output_shapes(proto, config.model)
-    metadata = _metadata(config, state, Path(checkpoint), outputs, fingerprint, dict(model_settings or {}))
-    del proto.metadata_props[:]
-    for key, value in metadata.items():
-        entry = proto.metadata_props.add()
-        entry.key, entry.value = key, value
-    proto.producer_name, proto.producer_version = "real2sim onnx_export", real2sim.__version__
-    proto.doc_string = f"real2sim branch completion ({config.size}, {config.variant})"
-    onnx.checker.check_model(proto)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out, proto.SerializeToString())
-    return ExportResult(out, time.perf_counter() - start, len(proto.graph.node), opset, tuple(outputs), metadata)
+    return proto
 
 
 def main(argv: list[str] | None = None) -> int:
