@@ -209,7 +209,7 @@ def export_checkpoint(checkpoint: Path, out: Path, opset: int = DEFAULT_OPSET, d
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(out, proto.SerializeToString())
-    return ExportResult(out, time.perf_counter() - start, len(proto.graph.node), opset, tuple(outputs), metadata)
+    return ExportResult(out, time.perf_counter() - start, len(proto.graph.node), opset, outputs, metadata)
 
 
 def trace_graph(config, model: nn.Module, opset: int = DEFAULT_OPSET):
