@@ -66,6 +66,7 @@ __all__ = [
     "scan_diameter_if_thick",
     "skeleton_diameter_mm",
     "with_skeleton_diameter",
+    "skeleton_diameter_is_estimate",
     "trunk_axis_of",
     "measure_readings",
     "trunk_diameter_mm",
@@ -927,6 +928,33 @@ def skeleton_diameter_mm(centres_m: np.ndarray, radii_m: np.ndarray, trunk: Trun
     diameter within a millimetre, the wider ones take in neighbouring points (2-12 mm thick) and the
     head's estimates read thick limbs up to 14 mm thin (docs/training.md, session 47).
     """
+    window = _diameter_window(centres_m, radii_m, trunk, window_m)
+    if window is None:
+        return None
+    radii, inside = window
+    if radius_reach is not None:
+        inside = _of_narrowest_reach(inside, np.asarray(radius_reach).reshape(-1))
+    return 2000.0 * float(np.median(radii[inside])) if inside.any() else None
+
+
+def skeleton_diameter_is_estimate(centres_m: np.ndarray, radii_m: np.ndarray, trunk: TrunkAxis | None,
+                                  window_m: tuple[float, float], radius_reach: np.ndarray | None) -> bool:
+    """Whether skeleton_diameter_mm reads the skeleton (S, 3), radii (S,) m from the radius head's estimates alone:
+    the model says which radii are scan circles' (radius_reach (S,), 0: the head's) and none in the window is.
+
+    Such a reading is the sparse view's (no slab around a centre there holds enough of the scan), and reads
+    far off: 1.3 mm for a 16.6 mm branch (docs/training.md, session 50), so the reading says so.
+    """
+    window = _diameter_window(centres_m, radii_m, trunk, window_m)
+    if window is None or radius_reach is None:
+        return False
+    _, inside = window
+    return bool(inside.any() and not (np.asarray(radius_reach).reshape(-1)[inside] > 0).any())
+
+
+def _diameter_window(centres_m, radii_m, trunk: TrunkAxis | None, window_m: tuple[float, float]):
+    """(radii (S,) m, mask (S,) of the centres with a positive radius window_m beyond the trunk's surface), or None
+    without a trunk with radii."""
     if trunk is None or len(trunk.centres_m) == 0:
         return None
     centres = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
@@ -935,10 +963,7 @@ def skeleton_diameter_mm(centres_m: np.ndarray, radii_m: np.ndarray, trunk: Trun
     if trunk_radii is None:
         return None
     beyond_surface = _trunk_distance(trunk, centres) - trunk_radii
-    inside = (beyond_surface >= window_m[0]) & (beyond_surface <= window_m[1]) & np.isfinite(radii) & (radii > 0)
-    if radius_reach is not None:
-        inside = _of_narrowest_reach(inside, np.asarray(radius_reach).reshape(-1))
-    return 2000.0 * float(np.median(radii[inside])) if inside.any() else None
+    return radii, (beyond_surface >= window_m[0]) & (beyond_surface <= window_m[1]) & np.isfinite(radii) & (radii > 0)
 
 
 def _of_narrowest_reach(inside: np.ndarray, radius_reach: np.ndarray) -> np.ndarray:
@@ -949,18 +974,23 @@ def _of_narrowest_reach(inside: np.ndarray, radius_reach: np.ndarray) -> np.ndar
     return inside & (radius_reach == fitted.min()) if len(fitted) else inside
 
 
-def with_skeleton_diameter(traits: BranchTraits, skeleton_diameters_mm, source: str = "skeletons") -> BranchTraits:
+def with_skeleton_diameter(traits: BranchTraits, skeleton_diameters_mm, source: str = "skeletons",
+                           estimates: int = 0) -> BranchTraits:
     """traits with the median of the skeleton_diameters_mm (skeleton_diameter_mm's, None where it reads none) as
     its diameter; traits as it is where every one is None. Inputs are not changed.
 
     One diameter per completion of the branch (e.g. one per mirror). The geometry stays the
-    cloud's: the skeleton gives the number, the cloud where it was read.
+    cloud's: the skeleton gives the number, the cloud where it was read. estimates: how many of the
+    diameters are the radius head's alone (skeleton_diameter_is_estimate), which the method then says.
     """
     diameters = [d for d in skeleton_diameters_mm if d is not None]
     if not diameters:
         return traits
-    return _with_diameter(traits, float(np.median(diameters)), f"2 x the median skeleton radius where the branch "
-                          f"leaves the trunk, median of {len(diameters)} {source}", "skeleton")
+    method = f"2 x the median skeleton radius where the branch leaves the trunk, median of {len(diameters)} {source}"
+    if estimates:
+        method += (f" ({estimates} of them with no scan circle there: the model's radius estimates, which read far "
+                   "off on a sparse scan)")
+    return _with_diameter(traits, float(np.median(diameters)), method, "skeleton")
 
 
 def median_traits(readings, source: str = "readings") -> BranchTraits:
@@ -1030,7 +1060,9 @@ def measure_completion(clouds_m, skeletons, window_m: tuple[float, float], trunk
     """
     measured = measure_readings(clouds_m, source, trunk_axis_m=trunk, **measure_inputs)
     diameters = [skeleton_diameter_mm(centres, radii, trunk, window_m, reach) for centres, radii, reach in skeletons]
-    return with_skeleton_diameter(measured, diameters, source)
+    estimates = sum(skeleton_diameter_is_estimate(centres, radii, trunk, window_m, reach)
+                    for (centres, radii, reach), diameter in zip(skeletons, diameters) if diameter is not None)
+    return with_skeleton_diameter(measured, diameters, source, estimates)
 
 
 def _end_along(points: np.ndarray, start: np.ndarray, direction: np.ndarray, reach_m: float) -> np.ndarray:

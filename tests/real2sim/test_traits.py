@@ -437,6 +437,40 @@ def test_skeleton_diameter_mm_reads_the_narrowest_fitted_reach_of_the_window_whe
         skeleton_diameter_mm(centres, radii, trunk, window, reach[:-1])
 
 
+def test_a_skeleton_diameter_from_the_radius_heads_estimates_alone_is_said_so():
+    from real2sim.traits import (measure_completion, skeleton_diameter_is_estimate, skeleton_diameter_mm,
+                                 trunk_axis_from_centres)
+
+    centres, radii, trunk_centres, trunk_radii = _leaning_branch_off_a_tapered_trunk()
+    trunk = trunk_axis_from_centres(trunk_centres, trunk_radii)
+    beyond = np.linalg.norm(centres[:, :2], axis=1) - np.interp(centres[:, 2], trunk_centres[:, 2], trunk_radii)
+    window = (0.01, 0.11)
+    inside = (beyond >= window[0]) & (beyond <= window[1])
+    head_in_window = np.where(inside, 0, 1)  # circles fitted beyond the window only
+    one_circle = head_in_window.copy()
+    one_circle[np.flatnonzero(inside)[0]] = 1
+    assert skeleton_diameter_is_estimate(centres, radii, trunk, window, head_in_window)
+    assert not skeleton_diameter_is_estimate(centres, radii, trunk, window, one_circle)
+    assert not skeleton_diameter_is_estimate(centres, radii, trunk, window, None)  # the model does not say
+    assert not skeleton_diameter_is_estimate(centres, radii, trunk, (1.0, 2.0), head_in_window)  # nothing there
+    assert not skeleton_diameter_is_estimate(centres, radii, None, window, head_in_window)
+
+    # As the Blender extension and onnx_export.complete read a completion: its scan's cloud and four skeletons,
+    # two of them with no circle in the window.
+    branch = scene(n_branch=6000, n_trunk=12000)
+    trunk = trunk_axis_from_centres(branch["trunk_axis"], branch["trunk_radii"])
+    skeleton, skeleton_radii = branch["skeleton"], branch["skeleton_radii"]
+    far = np.linalg.norm(skeleton[:, :2], axis=1) > 0.2  # fitted only beyond the window
+    reaches = [np.ones(100, dtype=np.int64)] * 2 + [np.where(far, 1, 0)] * 2
+    skeletons = [(skeleton, skeleton_radii, reach) for reach in reaches]
+    read = measure_completion([branch["cloud"]], skeletons, window, trunk, junction_m=branch["junction"])
+    expected = [skeleton_diameter_mm(skeleton, skeleton_radii, trunk, window, reach) for reach in reaches]
+    assert read.diameter_mm == pytest.approx(np.median(expected))
+    assert "median of 4 mirrored completions (2 of them with no scan circle there" in read.method["diameter_mm"]
+    fitted = measure_completion([branch["cloud"]], skeletons[:2], window, trunk, junction_m=branch["junction"])
+    assert "no scan circle" not in fitted.method["diameter_mm"]
+
+
 def test_with_skeleton_diameter_takes_the_median_skeleton_diameter_over_the_scan_rule_and_scan_first():
     from real2sim.traits import BranchTraits, scan_diameter_if_thick, scan_first, with_skeleton_diameter
 
@@ -450,6 +484,10 @@ def test_with_skeleton_diameter_takes_the_median_skeleton_diameter_over_the_scan
     assert read.filled_from == {"diameter_mm": "skeleton"}
     assert read.row()["notes"].startswith("diameter_mm: 2 x the median skeleton radius")
     assert "median of 3 mirrored completions" in read.method["diameter_mm"]
+    assert "no scan circle" not in read.method["diameter_mm"]
+    estimated = with_skeleton_diameter(cloud, [24.0, None, 20.0, 30.0], "mirrored completions", estimates=1)
+    assert estimated.diameter_mm == 24.0
+    assert "median of 3 mirrored completions (1 of them with no scan circle there" in estimated.method["diameter_mm"]
     assert cloud.diameter_mm == 11.0 and cloud.filled_from == {}  # untouched
     assert with_skeleton_diameter(cloud, [None, None]) is cloud and with_skeleton_diameter(cloud, []) is cloud
     unread = BranchTraits(reasons={"diameter_mm": "too sparse", "length_cm": "no tip"})

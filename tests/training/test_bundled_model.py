@@ -51,7 +51,7 @@ def test_on_trees_it_never_saw_the_bundled_model_reads_diameters_closer_than_the
     for branch in test_branches(report / "data" / "fb", config.traits, "all"):
         partial = read_points(branch.partial_paths[0])
         completions = bundled.complete_mirrored(partial, mirrors=reading.mirrors)
-        skeletons = [d for d in skeleton_diameters_mm(bundled, completions, [branch] * len(completions), reading)
+        skeletons = [d for d, _ in skeleton_diameters_mm(bundled, completions, [branch] * len(completions), reading)
                      if d is not None]
         scanned = measure_branch(partial, trunk_axis_m=branch.trunk_centres_m, trunk_radii_m=branch.trunk_radii_m,
                                  junction_m=np.zeros(3), options=config.traits).diameter_mm
@@ -86,7 +86,7 @@ def test_the_complete_command_reads_a_dataset_tree_as_the_report_does(report, bu
     for branch, row in zip(branches, rows):
         partial = read_points(branch.partial_paths[0])
         completions = bundled.complete_mirrored(partial, mirrors=reading.mirrors)
-        skeletons = [d for d in skeleton_diameters_mm(bundled, completions, [branch] * len(completions), reading)
+        skeletons = [d for d, _ in skeleton_diameters_mm(bundled, completions, [branch] * len(completions), reading)
                      if d is not None]
         if skeletons:  # the report's reading, in the branch-local frame; the command's is on the trunk
             read += 1
