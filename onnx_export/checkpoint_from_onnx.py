@@ -118,9 +118,12 @@ def checkpoint_from_onnx(model_path: str | Path) -> dict:
     if missing:
         raise RecoveryError(f"{path}: no {', '.join(META[k] for k in missing)} metadata; only a model written by "
                             "onnx_export.export can be read back")
-    saved_config = json.loads(metadata[META["training_config"]])
-    origin = json.loads(metadata[META["checkpoint"]])
-    config = config_from_checkpoint(saved_config, str(path))
+    try:
+        saved_config = json.loads(metadata[META["training_config"]])
+        origin = json.loads(metadata[META["checkpoint"]])
+        config = config_from_checkpoint(saved_config, str(path))
+    except ValueError as error:  # JSON's decode errors and ConfigError alike
+        raise RecoveryError(f"{path}: its metadata does not describe a model this version builds ({error})") from None
     model = BranchCompletionModel(config.model).eval()
     fresh = model.state_dict()
     probe = _probe_values(fresh)

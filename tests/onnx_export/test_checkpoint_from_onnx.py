@@ -97,6 +97,14 @@ def test_a_file_without_the_exports_metadata_is_refused(tiny_export, tmp_path):
         checkpoint_from_onnx(bare)
     with pytest.raises(RecoveryError, match="missing.onnx: no such file"):
         checkpoint_from_onnx(tmp_path / "missing.onnx")
+    from onnx_export.runtime import META
+
+    proto = onnx.load(str(model_path))
+    next(e for e in proto.metadata_props if e.key == META["training_config"]).value = '{"model": {"depth": -1'
+    broken = tmp_path / "broken.onnx"
+    onnx.save(proto, str(broken))
+    with pytest.raises(RecoveryError, match="broken.onnx: its metadata does not describe a model this version builds"):
+        checkpoint_from_onnx(broken)
     text = tmp_path / "text.onnx"
     text.write_text("not a model")
     with pytest.raises(RecoveryError, match="text.onnx: not an ONNX model"):
