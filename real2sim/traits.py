@@ -66,7 +66,7 @@ __all__ = [
     "scan_diameter_if_thick",
     "skeleton_diameter_mm",
     "with_skeleton_diameter",
-    "skeleton_diameter_is_estimate",
+    "skeleton_diameter_reading",
     "trunk_axis_of",
     "measure_readings",
     "trunk_diameter_mm",
@@ -928,42 +928,33 @@ def skeleton_diameter_mm(centres_m: np.ndarray, radii_m: np.ndarray, trunk: Trun
     diameter within a millimetre, the wider ones take in neighbouring points (2-12 mm thick) and the
     head's estimates read thick limbs up to 14 mm thin (docs/training.md, session 47).
     """
-    window = _diameter_window(centres_m, radii_m, trunk, window_m)
-    if window is None:
-        return None
-    radii, inside = window
-    if radius_reach is not None:
-        inside = _of_narrowest_reach(inside, np.asarray(radius_reach).reshape(-1))
-    return 2000.0 * float(np.median(radii[inside])) if inside.any() else None
+    return skeleton_diameter_reading(centres_m, radii_m, trunk, window_m, radius_reach)[0]
 
 
-def skeleton_diameter_is_estimate(centres_m: np.ndarray, radii_m: np.ndarray, trunk: TrunkAxis | None,
-                                  window_m: tuple[float, float], radius_reach: np.ndarray | None) -> bool:
-    """Whether skeleton_diameter_mm reads the skeleton (S, 3), radii (S,) m from the radius head's estimates alone:
-    the model says which radii are scan circles' (radius_reach (S,), 0: the head's) and none in the window is.
+def skeleton_diameter_reading(centres_m: np.ndarray, radii_m: np.ndarray, trunk: TrunkAxis | None,
+                              window_m: tuple[float, float],
+                              radius_reach: np.ndarray | None = None) -> tuple[float | None, bool]:
+    """(skeleton_diameter_mm's diameter, whether it is the radius head's estimates alone) of one skeleton.
 
-    Such a reading is the sparse view's (no slab around a centre there holds enough of the scan), and reads
-    far off: 1.3 mm for a 16.6 mm branch (docs/training.md, session 50), so the reading says so.
+    An estimate: the model says which radii are scan circles' (radius_reach, 0: the head's) and none in the
+    window is. Such a reading is the sparse view's (no slab around a centre there holds enough of the scan)
+    and reads far off: 1.3 mm for a 16.6 mm branch (docs/training.md, session 50), so the reading says so.
     """
-    window = _diameter_window(centres_m, radii_m, trunk, window_m)
-    if window is None or radius_reach is None:
-        return False
-    _, inside = window
-    return bool(inside.any() and not (np.asarray(radius_reach).reshape(-1)[inside] > 0).any())
-
-
-def _diameter_window(centres_m, radii_m, trunk: TrunkAxis | None, window_m: tuple[float, float]):
-    """(radii (S,) m, mask (S,) of the centres with a positive radius window_m beyond the trunk's surface), or None
-    without a trunk with radii."""
     if trunk is None or len(trunk.centres_m) == 0:
-        return None
+        return None, False
     centres = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
     radii = np.asarray(radii_m, dtype=np.float64).reshape(-1)
     trunk_radii = _trunk_radius_at(trunk, centres)
     if trunk_radii is None:
-        return None
+        return None, False
     beyond_surface = _trunk_distance(trunk, centres) - trunk_radii
-    return radii, (beyond_surface >= window_m[0]) & (beyond_surface <= window_m[1]) & np.isfinite(radii) & (radii > 0)
+    inside = (beyond_surface >= window_m[0]) & (beyond_surface <= window_m[1]) & np.isfinite(radii) & (radii > 0)
+    reach = None if radius_reach is None else np.asarray(radius_reach).reshape(-1)
+    if reach is not None:
+        inside = _of_narrowest_reach(inside, reach)
+    if not inside.any():
+        return None, False
+    return 2000.0 * float(np.median(radii[inside])), reach is not None and not (reach[inside] > 0).any()
 
 
 def _of_narrowest_reach(inside: np.ndarray, radius_reach: np.ndarray) -> np.ndarray:
@@ -981,7 +972,7 @@ def with_skeleton_diameter(traits: BranchTraits, skeleton_diameters_mm, source: 
 
     One diameter per completion of the branch (e.g. one per mirror). The geometry stays the
     cloud's: the skeleton gives the number, the cloud where it was read. estimates: how many of the
-    diameters are the radius head's alone (skeleton_diameter_is_estimate), which the method then says.
+    diameters are the radius head's alone (skeleton_diameter_reading), which the method then says.
     """
     diameters = [d for d in skeleton_diameters_mm if d is not None]
     if not diameters:
@@ -1059,10 +1050,8 @@ def measure_completion(clouds_m, skeletons, window_m: tuple[float, float], trunk
     Blender extension and ``python -m onnx_export.complete`` read a completed branch.
     """
     measured = measure_readings(clouds_m, source, trunk_axis_m=trunk, **measure_inputs)
-    diameters = [skeleton_diameter_mm(centres, radii, trunk, window_m, reach) for centres, radii, reach in skeletons]
-    estimates = sum(skeleton_diameter_is_estimate(centres, radii, trunk, window_m, reach)
-                    for (centres, radii, reach), diameter in zip(skeletons, diameters) if diameter is not None)
-    return with_skeleton_diameter(measured, diameters, source, estimates)
+    readings = [skeleton_diameter_reading(centres, radii, trunk, window_m, reach) for centres, radii, reach in skeletons]
+    return with_skeleton_diameter(measured, [d for d, _ in readings], source, sum(e for _, e in readings))
 
 
 def _end_along(points: np.ndarray, start: np.ndarray, direction: np.ndarray, reach_m: float) -> np.ndarray:

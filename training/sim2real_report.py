@@ -38,8 +38,8 @@ from real2sim.qsm import read_qsm
 from real2sim.reference_traits import reference_branch_traits
 from real2sim.trait_metrics import ErrorSummary, cut_score, error_summary
 from real2sim.traits import (BranchTraits, TraitOptions, measure_branch, median_traits, scan_diameter_if_thick,
-                             scan_first, skeleton_diameter_is_estimate, skeleton_diameter_mm,
-                             trunk_axis_from_centres, with_skeleton_diameter)
+                             scan_first, skeleton_diameter_reading, trunk_axis_from_centres,
+                             with_skeleton_diameter)
 
 BUDGET_FOLDER = Path(__file__).parent / "configs" / "report"
 DEFAULT_OUT = Path("reports") / "quickstart"
@@ -288,16 +288,14 @@ def row_clouds(row: Row, branches: list[TestBranch], view: int, completer=None,
 
 def skeleton_diameters_mm(completer: BranchCompleter, completions: list, branches: list[TestBranch],
                           reading: CompletionReading) -> list[tuple[float | None, bool]]:
-    """Each completion's real2sim.traits.skeleton_diameter_mm (None where it reads none) and whether it is the radius
-    head's estimates alone (skeleton_diameter_is_estimate); all (None, False) unless the reading asks for them and
+    """Each completion's real2sim.traits.skeleton_diameter_reading: its diameter (None where it reads none) and
+    whether it is the radius head's estimates alone; all (None, False) unless the reading asks for them and
     the model's skeleton radii are the scan's circles."""
     if not (reading.diameter_from_skeleton and completer.skeleton_radii_from_scan):
         return [(None, False)] * len(branches)
     trunks = [trunk_axis_from_centres(b.trunk_centres_m, b.trunk_radii_m) for b in branches]
-    window = reading.skeleton_diameter_window_m
-    return [(skeleton_diameter_mm(c.skeleton, c.skeleton_radii, trunk, window, c.skeleton_radius_reach),
-             skeleton_diameter_is_estimate(c.skeleton, c.skeleton_radii, trunk, window, c.skeleton_radius_reach))
-            for c, trunk in zip(completions, trunks)]
+    return [skeleton_diameter_reading(c.skeleton, c.skeleton_radii, trunk, reading.skeleton_diameter_window_m,
+                                      c.skeleton_radius_reach) for c, trunk in zip(completions, trunks)]
 
 
 def _traits_of(job: tuple) -> BranchTraits:
@@ -357,7 +355,7 @@ def measure_row(row: Row, branches: list[TestBranch], views: int, onnx_path: Pat
                     of_branch = [of_mirror[index] for of_mirror in skeleton_readings]
                     branch_traits = with_skeleton_diameter(
                         branch_traits, [d for d, _ in of_branch], "mirrored completions",
-                        sum(estimate for d, estimate in of_branch if d is not None))
+                        sum(estimate for _, estimate in of_branch))
                 if of_scans is not None:
                     branch_traits = scan_diameter_if_thick(branch_traits, lambda: of_scans[index],
                                                            reading.scan_diameter_from_mm)

@@ -438,7 +438,7 @@ def test_skeleton_diameter_mm_reads_the_narrowest_fitted_reach_of_the_window_whe
 
 
 def test_a_skeleton_diameter_from_the_radius_heads_estimates_alone_is_said_so():
-    from real2sim.traits import (measure_completion, skeleton_diameter_is_estimate, skeleton_diameter_mm,
+    from real2sim.traits import (measure_completion, skeleton_diameter_mm, skeleton_diameter_reading,
                                  trunk_axis_from_centres)
 
     centres, radii, trunk_centres, trunk_radii = _leaning_branch_off_a_tapered_trunk()
@@ -449,11 +449,16 @@ def test_a_skeleton_diameter_from_the_radius_heads_estimates_alone_is_said_so():
     head_in_window = np.where(inside, 0, 1)  # circles fitted beyond the window only
     one_circle = head_in_window.copy()
     one_circle[np.flatnonzero(inside)[0]] = 1
-    assert skeleton_diameter_is_estimate(centres, radii, trunk, window, head_in_window)
-    assert not skeleton_diameter_is_estimate(centres, radii, trunk, window, one_circle)
-    assert not skeleton_diameter_is_estimate(centres, radii, trunk, window, None)  # the model does not say
-    assert not skeleton_diameter_is_estimate(centres, radii, trunk, (1.0, 2.0), head_in_window)  # nothing there
-    assert not skeleton_diameter_is_estimate(centres, radii, None, window, head_in_window)
+    def is_estimate(*args):
+        diameter, estimate = skeleton_diameter_reading(*args)
+        assert diameter == skeleton_diameter_mm(*args)  # the same diameter, read once
+        return estimate
+
+    assert is_estimate(centres, radii, trunk, window, head_in_window)
+    assert not is_estimate(centres, radii, trunk, window, one_circle)
+    assert not is_estimate(centres, radii, trunk, window, None)  # the model does not say
+    assert not is_estimate(centres, radii, trunk, (1.0, 2.0), head_in_window)  # nothing there
+    assert not is_estimate(centres, radii, None, window, head_in_window)
 
     # As the Blender extension and onnx_export.complete read a completion: its scan's cloud and four skeletons,
     # two of them with no circle in the window.
