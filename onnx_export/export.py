@@ -145,6 +145,8 @@ def _metadata(config, state: dict, checkpoint: Path, outputs: tuple[str, ...], f
                        "stage": state.get("stage"), "epoch": state.get("epoch")}
     if model_settings:  # training_config is the config exported; these say where it differs from the checkpoint's
         checkpoint_info["model_settings"] = model_settings
+    if "from_onnx" in state:  # weights read back from an earlier export (onnx_export.checkpoint_from_onnx)
+        checkpoint_info["from_onnx"] = state["from_onnx"]
     values = {
         "format_version": str(FORMAT_VERSION),
         "model_version": real2sim.__version__,

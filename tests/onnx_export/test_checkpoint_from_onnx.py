@@ -62,6 +62,14 @@ def test_the_cli_writes_a_checkpoint_that_exports_the_same_graph_and_completes_t
     again = tmp_path / "again.onnx"
     export_checkpoint(out, again)
     assert onnx.load(str(again)).graph.SerializeToString() == onnx.load(str(model_path)).graph.SerializeToString()
+    # The new export says where its weights came from: the file read back and that file's own checkpoint.
+    import json
+
+    from onnx_export.runtime import META
+
+    recorded = json.loads({e.key: e.value for e in onnx.load(str(again)).metadata_props}[META["checkpoint"]])
+    assert recorded["file"] == "back.pt" and recorded["from_onnx"]["file"] == model_path.name
+    assert recorded["from_onnx"]["checkpoint"]["file"] == checkpoint.name
     cloud = branch_cloud()
     first, second = BranchCompleter(model_path).complete(cloud), BranchCompleter(again).complete(cloud)
     np.testing.assert_array_equal(first.dense, second.dense)
