@@ -24,6 +24,9 @@ MIRRORED_SKELETON = "real2sim_mirror_{}_skeleton"
 # Whether the skeleton's radii are the scan's circles (BranchCompleter.skeleton_radii_from_scan): then they read
 # the diameter (CompletionReading.diameter_from_skeleton).
 RADII_FROM_SCAN = "real2sim_radii_from_scan"
+# The scan's median point spacing (mm), kept so that Compute Traits can tell a completion of a sparse scan
+# (CompletionReading.sparse_scan_reason) after the scan itself is gone.
+SCAN_SPACING = "real2sim_scan_spacing_mm"
 
 
 class REAL2SIM_OT_import_points(bpy.types.Operator, ImportHelper):
@@ -101,7 +104,7 @@ class REAL2SIM_OT_complete(SteppedOperator, bpy.types.Operator):
         from headless.point_cloud_objects import (point_cloud_object, points_world, skeleton_curve_object,
                                                   write_point_vectors, write_skeleton_set)
         from onnx_export.runtime import CompletionReading, InvalidPointsError
-        from real2sim.cloud_units import branch_units_problem
+        from real2sim.cloud_units import branch_units_problem, median_point_spacing_m
         from real2sim.polyline import skeleton_order
 
         settings, scene = settings_of(context), context.scene
@@ -133,6 +136,7 @@ class REAL2SIM_OT_complete(SteppedOperator, bpy.types.Operator):
                 write_point_vectors(dense, MIRRORED_DENSE.format(number), completion.dense)
             dense[KIND] = "completed"
             dense["real2sim_source_object"] = obj.name
+            dense[SCAN_SPACING] = 1000.0 * median_point_spacing_m(points[obj.name])
             for key in PASSED_ON:
                 if key in obj:
                     dense[key] = obj[key]

@@ -86,8 +86,11 @@ def measure_object(obj: bpy.types.Object, scene: bpy.types.Scene, options, scan_
     is its skeletons' where their radii are the scan's circles (real2sim.traits.skeleton_diameter_mm), with
     scan first too, whose crotch angle weighs the completion's by scan_first_angle_weight_for its mirrors;
     without scan first, a diameter read from the completed cloud at scan_diameter_from_mm or thicker (0: never)
-    is its scan's (scan_diameter_if_thick)."""
+    is its scan's (scan_diameter_if_thick); none from the completion of a scan too sparse (sparse_scan_reason of the
+    scan's spacing, which Complete Branches kept on the completed cloud)."""
     from real2sim import traits
+
+    from .operators_completion import SCAN_SPACING
 
     def mirrors_of(cloud: bpy.types.Object) -> list[np.ndarray]:
         return [] if predicted_skeleton else mirrored_completions(cloud)  # the mirrors have no skeleton curve
@@ -100,10 +103,15 @@ def measure_object(obj: bpy.types.Object, scene: bpy.types.Scene, options, scan_
         return traits.measure_completion([inputs.pop("points_m"), *mirrored], skeletons,
                                          reading.skeleton_diameter_window_m, trunk, options=options, **inputs)
 
+    def measure_completed() -> traits.BranchTraits:
+        sparse = reading.sparse_scan_reason(obj[SCAN_SPACING]) if SCAN_SPACING in obj else None
+        measured = measure(obj, mirrored)
+        return measured if sparse is None else traits.without_diameter(measured, sparse)
+
     scan, mirrored = scan_of(obj), mirrors_of(obj)
     if scan is None:
-        return measure(obj, mirrored)
-    return traits.scan_and_completion_traits(lambda: measure(scan, mirrors_of(scan)), lambda: measure(obj, mirrored),
+        return measure_completed()
+    return traits.scan_and_completion_traits(lambda: measure(scan, mirrors_of(scan)), measure_completed,
                                              scan_first, reading.scan_diameter_from_mm,
                                              reading.scan_first_angle_weight_for(1 + len(mirrored)))
 

@@ -140,6 +140,7 @@ class REAL2SIM_PT_traits(_Real2SimPanel, bpy.types.Panel):
         row.active = settings.traits_scan_first
         row.prop(settings, "completion_scan_first_angle_weight")
         layout.prop(settings, "completion_diameter_from_skeleton")
+        layout.prop(settings, "completion_max_scan_spacing_mm")
         layout.prop(settings, "traits_predicted_skeleton")
         layout.operator("real2sim.compute_traits", icon="DRIVER_DISTANCE")
         layout.template_list("REAL2SIM_UL_traits", "", settings, "trait_rows", settings, "trait_index", rows=5)

@@ -140,7 +140,7 @@ class CompletionReading:
     """How a completed branch is measured: the median of the traits of its first ``mirrors`` of MIRRORS (1: alone);
     the diameter from the model's skeleton (``diameter_from_skeleton``), else its scan's where that median reads
     at least ``scan_diameter_from_mm``; scan first, the crotch angle weighted ``scan_first_angle_weight`` to the
-    completion's."""
+    completion's; no diameter from the completion of a scan sparser than ``max_scan_spacing_mm``."""
 
     # 4 read best of 1-4 on validation at both seeds measured: 0.86x and 0.94x the scan's diameter error
     # where it measures, against 1.07x and 1.33x for the unmirrored completion (docs/training.md, session 18).
@@ -164,6 +164,21 @@ class CompletionReading:
     # Scan first: where the scan and the median of all the mirrors' completions both read a crotch angle, the
     # completion's weight in their mean (real2sim.traits.blended_angle; scan_first_angle_weight_for); 0: the scan's.
     scan_first_angle_weight: float = SCAN_FIRST_ANGLE_WEIGHT
+    # A completion of a scan whose points lie farther apart than this (mm, the median distance to the nearest
+    # other point, real2sim.cloud_units.median_point_spacing_m) gives no diameter; 0: always one. The bundled
+    # model was trained on scans 1.3-1.9 mm apart; on fb36's test views thinned by voxels it read diameters
+    # 1.39-1.45 mm off under 2.5 mm apart, 2.3-2.4 mm off at 2.5-3.25, and 3.2-6.0 mm off, 2.1-5.6 mm thin,
+    # beyond (docs/onnx.md, "Sparse scans").
+    max_scan_spacing_mm: float = 3.0
+
+    def sparse_scan_reason(self, scan_spacing_mm: float) -> str | None:
+        """Why the completion of a scan whose points lie scan_spacing_mm apart (median_point_spacing_m, in mm) gives
+        no diameter, or None (NaN, a scan of under 2 points: None)."""
+        if self.max_scan_spacing_mm == 0 or not scan_spacing_mm > self.max_scan_spacing_mm:
+            return None
+        return (f"the scan's points lie {scan_spacing_mm:.1f} mm apart (median), farther than the "
+                f"{self.max_scan_spacing_mm:g} mm up to which the model's diameters hold: a completion of it "
+                f"reads branches thin")
 
     def scan_first_angle_weight_for(self, completions: int) -> float:
         """The completion's weight in a scan-first crotch angle read from this many mirrored completions of a scan:
@@ -178,6 +193,8 @@ class CompletionReading:
             raise ValueError(f"scan_diameter_from_mm must be 0 (never) or more, got {self.scan_diameter_from_mm}")
         if not 0 <= self.scan_first_angle_weight <= 1:
             raise ValueError(f"scan_first_angle_weight must be 0 to 1, got {self.scan_first_angle_weight}")
+        if not self.max_scan_spacing_mm >= 0:
+            raise ValueError(f"max_scan_spacing_mm must be 0 (never) or more, got {self.max_scan_spacing_mm}")
         window = tuple(self.skeleton_diameter_window_m)
         if len(window) != 2 or not 0 <= window[0] < window[1]:
             raise ValueError(f"skeleton_diameter_window_m must be two distances (m) from 0 up, the first the nearer, "

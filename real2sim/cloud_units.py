@@ -20,3 +20,21 @@ def branch_units_problem(points_m: np.ndarray, max_extent_m: float = MAX_BRANCH_
         return (f"spans {extent:.1f} m, more than a branch ({max_extent_m:g} m): are its coordinates millimetres "
                 f"or centimetres? Import it again with that unit")
     return None
+
+
+def median_point_spacing_m(points_m: np.ndarray, sample: int = 512, seed: int = 0) -> float:
+    """The median distance (m) from up to `sample` of a cloud's points (N, 3) to their nearest other point; NaN
+    under 2 points (the sample is seeded, so a cloud reads the same each time)."""
+    points = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+    if len(points) < 2:
+        return float("nan")
+    points = points - points.mean(axis=0)  # about the centre, |a|^2 - 2ab + |b|^2 keeps sub-millimetre spacings
+    norms = np.einsum("ij,ij->i", points, points)
+    picked = np.random.default_rng(seed).choice(len(points), min(sample, len(points)), replace=False)
+    nearest = np.empty(len(picked))
+    for start in range(0, len(picked), 64):  # 64 x N distances at a time: bounded memory on a million points
+        index = picked[start:start + 64]
+        squared = norms[index, None] - 2.0 * points[index] @ points.T + norms[None, :]
+        squared[np.arange(len(index)), index] = np.inf
+        nearest[start:start + 64] = squared.min(axis=1)
+    return float(np.sqrt(max(float(np.median(nearest)), 0.0)))

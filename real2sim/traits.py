@@ -64,6 +64,7 @@ __all__ = [
     "blended_angle",
     "SCAN_FIRST_ANGLE_WEIGHT",
     "scan_diameter_if_thick",
+    "without_diameter",
     "skeleton_diameter_mm",
     "with_skeleton_diameter",
     "skeleton_diameter_reading",
@@ -911,6 +912,13 @@ def scan_diameter_if_thick(completion: BranchTraits, measure_scan, from_mm: floa
     return _with_diameter(completion, scan.diameter_mm, method, "scan", junction_m=scan.junction_m,
                           direction=scan.direction, polyline_m=scan.polyline_m, radii_m=scan.radii_m,
                           diameter_arc_m=scan.diameter_arc_m)
+
+
+def without_diameter(traits: BranchTraits, reason: str) -> BranchTraits:
+    """A copy of traits with no diameter (nor the arc it was read at), reason its reason; inputs are not changed."""
+    return replace(traits, diameter_mm=None, diameter_arc_m=None, reasons={**traits.reasons, "diameter_mm": reason},
+                   method={k: v for k, v in traits.method.items() if k != "diameter_mm"},
+                   filled_from={k: v for k, v in traits.filled_from.items() if k != "diameter_mm"})
 
 
 def skeleton_diameter_mm(centres_m: np.ndarray, radii_m: np.ndarray, trunk: TrunkAxis | None,

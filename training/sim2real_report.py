@@ -30,6 +30,7 @@ import numpy as np
 
 from onnx_export.runtime import MIRRORS, BranchCompleter, CompletionReading, default_model_path
 from real2sim.atomic import atomic_write_bytes
+from real2sim.cloud_units import median_point_spacing_m
 from real2sim.dataset import TREE_RECORD, read_layout
 from real2sim.io_points import read_points
 from real2sim.progress import progress_bar
@@ -39,7 +40,7 @@ from real2sim.reference_traits import reference_branch_traits
 from real2sim.trait_metrics import ErrorSummary, cut_score, error_summary
 from real2sim.traits import (BranchTraits, TraitOptions, measure_branch, median_traits, scan_diameter_if_thick,
                              scan_first, skeleton_diameter_reading, trunk_axis_from_centres,
-                             with_skeleton_diameter)
+                             with_skeleton_diameter, without_diameter)
 
 BUDGET_FOLDER = Path(__file__).parent / "configs" / "report"
 DEFAULT_OUT = Path("reports") / "quickstart"
@@ -314,7 +315,8 @@ def measure_row(row: Row, branches: list[TestBranch], views: int, onnx_path: Pat
     reading.diameter_from_skeleton and the model fits the scan's circles (skeleton_diameters_mm), else
     the partial's where that median reads at least
     reading.scan_diameter_from_mm: from scan (BASELINE's measurements of the same views) when
-    given, else the partials are measured here. Its cloud and CD are the identity mirror's.
+    given, else the partials are measured here; none from a partial too sparse
+    (reading.sparse_scan_reason). Its cloud and CD are the identity mirror's.
     """
     from concurrent.futures import ProcessPoolExecutor
     import multiprocessing
@@ -356,6 +358,10 @@ def measure_row(row: Row, branches: list[TestBranch], views: int, onnx_path: Pat
                     branch_traits = with_skeleton_diameter(
                         branch_traits, [d for d, _ in of_branch], "mirrored completions",
                         sum(estimate for _, estimate in of_branch))
+                if completer is not None:
+                    spacing_mm = 1000.0 * median_point_spacing_m(read_points(branch.partial_paths[view]))
+                    sparse = reading.sparse_scan_reason(spacing_mm)
+                    branch_traits = branch_traits if sparse is None else without_diameter(branch_traits, sparse)
                 if of_scans is not None:
                     branch_traits = scan_diameter_if_thick(branch_traits, lambda: of_scans[index],
                                                            reading.scan_diameter_from_mm)

@@ -169,9 +169,11 @@ def test_export_dataset_writes_a_dataset_that_passes_the_check(loop):
 
 def test_complete_makes_completed_points_and_a_skeleton_curve_with_the_predicted_radii(loop, tiny_models):
     pytest.importorskip("onnxruntime")
+    from blender_addon.operators_completion import SCAN_SPACING
     from blender_addon.operators_traits import branch_inputs, completed_skeletons, mirrored_completions
     from headless.point_cloud_objects import curve_points_world, points_world
-    from onnx_export.runtime import MIRRORS, BranchCompleter
+    from onnx_export.runtime import MIRRORS, BranchCompleter, CompletionReading
+    from real2sim.cloud_units import median_point_spacing_m
     from real2sim.polyline import arc_length_m, skeleton_order
 
     settings = bpy.context.scene.real2sim
@@ -212,6 +214,9 @@ def test_complete_makes_completed_points_and_a_skeleton_curve_with_the_predicted
         assert np.linalg.norm(centers[0] - junction) <= np.linalg.norm(centers[-1] - junction)
         assert arc_length_m(centers)[-1] <= arc_length_m(expected.skeleton)[-1] + 1e-9
         assert dense["real2sim_branch_id"] == obj["real2sim_branch_id"]
+        # the scan's point spacing, for Compute Traits to tell a completion of a sparse scan once the scan is gone
+        assert dense[SCAN_SPACING] == pytest.approx(1000 * median_point_spacing_m(points_world(obj)), rel=1e-9)
+        assert dense[SCAN_SPACING] <= CompletionReading().max_scan_spacing_mm
         # the predicted skeleton is measured along only when asked (at `small` it misleads: docs/traits.md)
         assert "skeleton_centres_m" not in branch_inputs(dense, bpy.context.scene)
         inputs = branch_inputs(dense, bpy.context.scene, predicted_skeleton=True)
@@ -358,7 +363,7 @@ def test_predicted_skeleton_setting_measures_a_completion_along_its_skeleton_cur
 
 
 def test_a_completions_diameter_is_the_median_of_its_mirrors_skeletons_beyond_the_trunk(loop):
-    from blender_addon.operators_completion import MIRRORED_SKELETON, RADII_FROM_SCAN
+    from blender_addon.operators_completion import MIRRORED_SKELETON, RADII_FROM_SCAN, SCAN_SPACING
     from blender_addon.operators_traits import branch_inputs, completed_skeletons
     from headless.point_cloud_objects import skeleton_curve_object, write_skeleton_set
     from onnx_export.runtime import CompletionReading
@@ -411,7 +416,17 @@ def test_a_completions_diameter_is_the_median_of_its_mirrors_skeletons_beyond_th
         assert "diameter_mm: from completion: 2 x the median skeleton radius" in first.notes
         assert scan_traits.crotch_angle_deg is not None  # the biggest branch's scan measures all (an earlier test)
         assert first.crotch_angle_deg == pytest.approx(scan_traits.crotch_angle_deg, rel=1e-6)
+        # A completion of a scan too sparse (as Complete Branches recorded it) gives no diameter: scan first
+        # takes the scan's; the completion alone has none, and says why.
+        spacing_mm = obj[SCAN_SPACING]
+        obj[SCAN_SPACING] = 2 * settings.completion_max_scan_spacing_mm
+        assert bpy.ops.real2sim.compute_traits() == {"FINISHED"}
+        assert settings.trait_rows[0].diameter_mm == pytest.approx(scan_traits.diameter_mm, rel=1e-6)
         settings.traits_scan_first = False
+        assert bpy.ops.real2sim.compute_traits() == {"FINISHED"}
+        assert "diameter_mm" not in settings.trait_rows[0].measured.split(",")
+        assert "mm apart (median), farther than the" in settings.trait_rows[0].notes
+        obj[SCAN_SPACING] = spacing_mm
         cloud_notes = None
         for flag, on in ((True, False), (False, True)):  # the setting off, or radii not the scan's: the cloud's
             curve[RADII_FROM_SCAN], settings.completion_diameter_from_skeleton = flag, on

@@ -136,3 +136,27 @@ def test_a_stopped_run_resumes_after_its_finished_rows(completed, scene, tmp_pat
     other.write_text(whole[0] + whole[1].replace("t0,1,", "t9,1,", 1))
     assert _run(scene, other, "--resume") == 1
     assert f"{other}: row 1 is t9:1, but scan 1 is t0:1" in capsys.readouterr().err
+
+
+def test_a_scan_too_sparse_gets_no_diameter_from_its_completion(scene, tmp_path):
+    from onnx_export.complete import read_completed_branch
+    from onnx_export.runtime import BranchCompleter, CompletionReading
+    from real2sim.cloud_units import median_point_spacing_m
+    from real2sim.traits import TraitOptions, trunk_axis_from_points
+
+    dense = read_points(scene / "t0_b001.ply")
+    sparse = dense[np.random.default_rng(1).choice(len(dense), 80, replace=False)]
+    assert 1000 * median_point_spacing_m(sparse) > 1.5 * CompletionReading().max_scan_spacing_mm
+    write_ply_points(tmp_path / "t0_b001.ply", sparse)
+    out = tmp_path / "traits.csv"
+    assert main([str(tmp_path / "t0_b001.ply"), "--tree-json", str(scene / "tree.json"), "--trunk",
+                 str(scene / "trunk.ply"), "--out", str(out), "--threads", "2", "--no-progress"]) == 0
+    (row,) = _rows(out)
+    assert row["diameter_mm"] == "" and "mm apart (median), farther than the" in row["notes"]
+    assert row["crotch_angle_deg"] != ""  # the other traits stand
+    # Read without the limit, the same completions give a diameter, and the limit is what withheld it.
+    scan = sparse + JUNCTION_M
+    completions = BranchCompleter(default_model_path(), threads=2).complete_mirrored(scan, mirrors=4)
+    unlimited = read_completed_branch(scan, completions, True, trunk_axis_from_points(read_points(scene / "trunk.ply")),
+                                      JUNCTION_M, TraitOptions(), CompletionReading(max_scan_spacing_mm=0.0))
+    assert unlimited.diameter_mm is not None

@@ -1,4 +1,5 @@
-"""CompletionReading: its checks and the scan-first angle weight it gives per number of mirrored completions."""
+"""CompletionReading: its checks, the scan-first angle weight it gives per number of mirrored completions, and the
+scans too sparse for a completion's diameter."""
 
 from __future__ import annotations
 
@@ -23,7 +24,17 @@ def test_the_angle_is_meaned_only_over_the_median_of_all_the_mirrors():
     ({"scan_first_angle_weight": 1.5}, "scan_first_angle_weight must be 0 to 1, got 1.5"),
     ({"scan_first_angle_weight": -0.1}, "scan_first_angle_weight must be 0 to 1"),
     ({"skeleton_diameter_window_m": (0.1, 0.01)}, "the first the nearer"),
+    ({"max_scan_spacing_mm": -1.0}, "max_scan_spacing_mm must be 0 \\(never\\) or more, got -1.0"),
 ])
 def test_bad_settings_are_refused_naming_the_field(fields, message):
     with pytest.raises(ValueError, match=message):
         CompletionReading(**fields)
+
+
+def test_a_completion_of_a_scan_sparser_than_the_limit_gives_no_diameter():
+    reading = CompletionReading(max_scan_spacing_mm=3.0)
+    assert reading.sparse_scan_reason(1.4) is None and reading.sparse_scan_reason(3.0) is None
+    assert reading.sparse_scan_reason(float("nan")) is None  # a scan of one point: nothing to say
+    reason = reading.sparse_scan_reason(9.56)
+    assert "9.6 mm apart" in reason and "3 mm" in reason
+    assert CompletionReading(max_scan_spacing_mm=0.0).sparse_scan_reason(50.0) is None  # 0: never

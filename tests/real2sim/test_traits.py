@@ -521,6 +521,31 @@ def test_with_skeleton_diameter_takes_the_median_skeleton_diameter_over_the_scan
     assert scan_first(scan, lambda: cloud, 0.0) is scan  # a cloud's diameter: the scan's stands
 
 
+def test_a_diameter_withheld_leaves_the_other_traits_and_scan_first_takes_the_scans():
+    from real2sim.traits import BranchTraits, scan_first, with_skeleton_diameter, without_diameter
+
+    line = np.array([[0.0, 0, 0], [0.1, 0, 0]])
+    cloud = BranchTraits(diameter_mm=11.0, crotch_angle_deg=60.0, length_cm=42.0, height_cm=91.0, polyline_m=line,
+                         diameter_arc_m=0.05, method={"ghosts": "none"})
+    completion = with_skeleton_diameter(cloud, [9.0, 10.0], "mirrored completions")
+    withheld = without_diameter(completion, "the scan's points lie 9.6 mm apart")
+    assert withheld.diameter_mm is None and withheld.diameter_arc_m is None
+    assert withheld.reasons == {"diameter_mm": "the scan's points lie 9.6 mm apart"}
+    assert withheld.filled_from == {} and withheld.method == {"ghosts": "none"}
+    assert (withheld.crotch_angle_deg, withheld.length_cm, withheld.height_cm) == (60.0, 42.0, 91.0)
+    assert withheld.polyline_m is line and completion.diameter_mm == 9.5  # untouched
+    # Scan first: a scan that reads a diameter keeps it (the skeleton's would have replaced it) ...
+    scan = BranchTraits(diameter_mm=27.0, crotch_angle_deg=50.0, length_cm=40.0, height_cm=90.0)
+    assert scan_first(scan, lambda: completion, 0.0).diameter_mm == 9.5
+    assert scan_first(scan, lambda: withheld, 0.0).diameter_mm == 27.0
+    # ... and one that reads none has none, with both reasons.
+    unread = BranchTraits(crotch_angle_deg=50.0, length_cm=40.0, height_cm=90.0,
+                          reasons={"diameter_mm": "only 17 dense points"})
+    first = scan_first(unread, lambda: withheld, 0.0)
+    assert first.diameter_mm is None
+    assert first.reasons["diameter_mm"] == "scan: only 17 dense points; completion: the scan's points lie 9.6 mm apart"
+
+
 def test_scan_first_reads_the_crotch_angle_as_the_weighted_mean_of_scan_and_completion_where_both_read_one():
     from real2sim.traits import SCAN_FIRST_ANGLE_WEIGHT, BranchTraits, blended_angle, scan_first
 

@@ -309,3 +309,31 @@ def test_a_model_row_reads_the_scans_diameter_only_where_its_completion_reads_th
     middle = float(np.median([d for d in own if d is not None]))
     between = diameters(middle)
     assert [g if c is not None and c >= middle else c for c, g in zip(own, everywhere)] == between
+
+
+def test_a_model_row_gives_no_diameter_for_partials_sparser_than_the_reading_allows(report):
+    from onnx_export.runtime import CompletionReading
+    from real2sim.cloud_units import median_point_spacing_m
+    from real2sim.io_points import read_points
+    from training.sim2real_report import MODEL_ROWS, measure_row, test_branches
+
+    config = load_report_config("tiny")
+    row = MODEL_ROWS[-1]
+    model = report / "models" / row.slug / "model.onnx"
+    branches = test_branches(report / "data" / "fb", config.traits)[:4]
+    spacings_mm = [1000 * median_point_spacing_m(read_points(b.partial_paths[0])) for b in branches]
+    assert max(spacings_mm) < CompletionReading().max_scan_spacing_mm  # the datasets' scans are denser (1.3-1.7)
+
+    def measured(limit_mm: float):
+        reading = CompletionReading(mirrors=1, diameter_from_skeleton=False, max_scan_spacing_mm=limit_mm)
+        return measure_row(row, branches, 1, model, config.traits, 1, reading=reading)
+
+    limit_mm = float(np.median(spacings_mm))
+    unlimited, limited = measured(0.0), measured(limit_mm)
+    for spacing_mm, free, held in zip(spacings_mm, unlimited, limited):
+        if spacing_mm > limit_mm:
+            assert held.traits.diameter_mm is None and "mm apart (median)" in held.traits.reasons["diameter_mm"]
+        else:
+            assert held.traits.diameter_mm == free.traits.diameter_mm
+        assert held.traits.crotch_angle_deg == free.traits.crotch_angle_deg  # the other traits stand
+    assert any(f.traits.diameter_mm is not None and h.traits.diameter_mm is None for f, h in zip(unlimited, limited))
