@@ -25,7 +25,7 @@ MIRRORED_SKELETON = "real2sim_mirror_{}_skeleton"
 # the diameter (CompletionReading.diameter_from_skeleton).
 RADII_FROM_SCAN = "real2sim_radii_from_scan"
 # The scan's median point spacing (mm), kept so that Compute Traits can tell a completion of a sparse scan
-# (CompletionReading.sparse_scan_reason) after the scan itself is gone.
+# (CompletionReading.without_diameter_if_sparse) after the scan itself is gone.
 SCAN_SPACING = "real2sim_scan_spacing_mm"
 
 

@@ -86,8 +86,8 @@ def measure_object(obj: bpy.types.Object, scene: bpy.types.Scene, options, scan_
     is its skeletons' where their radii are the scan's circles (real2sim.traits.skeleton_diameter_mm), with
     scan first too, whose crotch angle weighs the completion's by scan_first_angle_weight_for its mirrors;
     without scan first, a diameter read from the completed cloud at scan_diameter_from_mm or thicker (0: never)
-    is its scan's (scan_diameter_if_thick); none from the completion of a scan too sparse (sparse_scan_reason of the
-    scan's spacing, which Complete Branches kept on the completed cloud)."""
+    is its scan's (scan_diameter_if_thick); none from the completion of a scan too sparse
+    (without_diameter_if_sparse, from the scan's spacing that Complete Branches kept on the completed cloud)."""
     from real2sim import traits
 
     from .operators_completion import SCAN_SPACING
@@ -104,9 +104,8 @@ def measure_object(obj: bpy.types.Object, scene: bpy.types.Scene, options, scan_
                                          reading.skeleton_diameter_window_m, trunk, options=options, **inputs)
 
     def measure_completed() -> traits.BranchTraits:
-        sparse = reading.sparse_scan_reason(obj[SCAN_SPACING]) if SCAN_SPACING in obj else None
         measured = measure(obj, mirrored)
-        return measured if sparse is None else traits.without_diameter(measured, sparse)
+        return reading.without_diameter_if_sparse(measured, obj[SCAN_SPACING]) if SCAN_SPACING in obj else measured
 
     scan, mirrored = scan_of(obj), mirrors_of(obj)
     if scan is None:

@@ -44,7 +44,7 @@ from real2sim.io_points import write_ply_points
 from real2sim.progress import progress_bar
 from real2sim.traits import (BranchTraits, TraitOptions, TrunkAxis, add_branch_cloud_arguments, branch_cloud_inputs,
                              branch_points, measure_branch, measure_completion, scan_and_completion_traits,
-                             without_diameter, write_traits_csv)
+                             write_traits_csv)
 
 from .runtime import (BranchCompleter, BranchCompletion, CompletionReading, InvalidPointsError,
                       ModelCompatibilityError, default_model_path)
@@ -59,7 +59,7 @@ def read_completed_branch(scan_m: np.ndarray, completions: list[BranchCompletion
 
     radii_from_scan: whether the model's skeleton radii are the scan's circles
     (BranchCompleter.skeleton_radii_from_scan), the only radii the skeleton's diameter is read from. The
-    completions give no diameter where the scan is too sparse (CompletionReading.sparse_scan_reason).
+    completions give no diameter where the scan is too sparse (CompletionReading.without_diameter_if_sparse).
     """
     def measure_scan() -> BranchTraits:
         return measure_branch(scan_m, trunk_axis_m=trunk, junction_m=junction_m, options=options)
@@ -70,8 +70,7 @@ def read_completed_branch(scan_m: np.ndarray, completions: list[BranchCompletion
             if reading.diameter_from_skeleton and radii_from_scan else []
         traits = measure_completion([c.dense for c in completions], skeletons, reading.skeleton_diameter_window_m,
                                     trunk, junction_m=junction_m, options=options)
-        sparse = reading.sparse_scan_reason(1000.0 * median_point_spacing_m(scan_m))
-        return traits if sparse is None else without_diameter(traits, sparse)
+        return reading.without_diameter_if_sparse(traits, 1000.0 * median_point_spacing_m(scan_m))
 
     return scan_and_completion_traits(measure_scan, measure_completions, scan_is_first, reading.scan_diameter_from_mm,
                                       reading.scan_first_angle_weight_for(len(completions)))

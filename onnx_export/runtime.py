@@ -46,7 +46,7 @@ import numpy as np
 
 from real2sim.normalization import NORMALIZATION_METHOD, Normalization, normalization_from_partial
 from real2sim.sampling import resample_indices
-from real2sim.traits import SCAN_FIRST_ANGLE_WEIGHT
+from real2sim.traits import SCAN_FIRST_ANGLE_WEIGHT, BranchTraits, without_diameter
 
 __all__ = [
     "BranchCompleter", "BranchCompletion", "InvalidPointsError", "ModelCompatibilityError", "FORMAT_VERSION",
@@ -179,6 +179,12 @@ class CompletionReading:
         return (f"the scan's points lie {scan_spacing_mm:.1f} mm apart (median), farther than the "
                 f"{self.max_scan_spacing_mm:g} mm up to which the model's diameters hold: a completion of it "
                 f"reads branches thin")
+
+    def without_diameter_if_sparse(self, completion: BranchTraits, scan_spacing_mm: float) -> BranchTraits:
+        """A completion's traits, without their diameter (real2sim.traits.without_diameter) where its scan's points
+        lie more than max_scan_spacing_mm apart (sparse_scan_reason); inputs are not changed."""
+        reason = self.sparse_scan_reason(scan_spacing_mm)
+        return completion if reason is None else without_diameter(completion, reason)
 
     def scan_first_angle_weight_for(self, completions: int) -> float:
         """The completion's weight in a scan-first crotch angle read from this many mirrored completions of a scan:

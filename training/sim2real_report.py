@@ -40,7 +40,7 @@ from real2sim.reference_traits import reference_branch_traits
 from real2sim.trait_metrics import ErrorSummary, cut_score, error_summary
 from real2sim.traits import (BranchTraits, TraitOptions, measure_branch, median_traits, scan_diameter_if_thick,
                              scan_first, skeleton_diameter_reading, trunk_axis_from_centres,
-                             with_skeleton_diameter, without_diameter)
+                             with_skeleton_diameter)
 
 BUDGET_FOLDER = Path(__file__).parent / "configs" / "report"
 DEFAULT_OUT = Path("reports") / "quickstart"
@@ -316,7 +316,7 @@ def measure_row(row: Row, branches: list[TestBranch], views: int, onnx_path: Pat
     the partial's where that median reads at least
     reading.scan_diameter_from_mm: from scan (BASELINE's measurements of the same views) when
     given, else the partials are measured here; none from a partial too sparse
-    (reading.sparse_scan_reason). Its cloud and CD are the identity mirror's.
+    (reading.without_diameter_if_sparse). Its cloud and CD are the identity mirror's.
     """
     from concurrent.futures import ProcessPoolExecutor
     import multiprocessing
@@ -360,8 +360,7 @@ def measure_row(row: Row, branches: list[TestBranch], views: int, onnx_path: Pat
                         sum(estimate for _, estimate in of_branch))
                 if completer is not None:
                     spacing_mm = 1000.0 * median_point_spacing_m(read_points(branch.partial_paths[view]))
-                    sparse = reading.sparse_scan_reason(spacing_mm)
-                    branch_traits = branch_traits if sparse is None else without_diameter(branch_traits, sparse)
+                    branch_traits = reading.without_diameter_if_sparse(branch_traits, spacing_mm)
                 if of_scans is not None:
                     branch_traits = scan_diameter_if_thick(branch_traits, lambda: of_scans[index],
                                                            reading.scan_diameter_from_mm)

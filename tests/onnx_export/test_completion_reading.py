@@ -38,3 +38,16 @@ def test_a_completion_of_a_scan_sparser_than_the_limit_gives_no_diameter():
     reason = reading.sparse_scan_reason(9.56)
     assert "9.6 mm apart" in reason and "3 mm" in reason
     assert CompletionReading(max_scan_spacing_mm=0.0).sparse_scan_reason(50.0) is None  # 0: never
+
+
+def test_a_sparse_scans_completion_loses_its_diameter_and_nothing_else():
+    from real2sim.traits import BranchTraits
+
+    completion = BranchTraits(diameter_mm=12.0, crotch_angle_deg=55.0, method={"diameter_mm": "skeleton"},
+                              filled_from={"diameter_mm": "skeleton"})
+    reading = CompletionReading(max_scan_spacing_mm=3.0)
+    assert reading.without_diameter_if_sparse(completion, 2.9) is completion
+    withheld = reading.without_diameter_if_sparse(completion, 9.6)
+    assert withheld.diameter_mm is None and withheld.crotch_angle_deg == 55.0
+    assert withheld.reasons["diameter_mm"] == reading.sparse_scan_reason(9.6)
+    assert completion.diameter_mm == 12.0
