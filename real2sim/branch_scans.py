@@ -22,6 +22,7 @@ import json
 import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -70,8 +71,11 @@ class BranchScan:
 
 
 def axis_labels(points_m: np.ndarray, plans: dict[int, AxisPlan], max_surface_distance_m: float,
-                chunk: int = 4096) -> np.ndarray:
-    """The axis id (N,) int32 whose tube surface is nearest each point (N, 3) m; UNLABELLED beyond the distance."""
+                chunk: int = 4096, on_axis: Callable[[], None] | None = None) -> np.ndarray:
+    """The axis id (N,) int32 whose tube surface is nearest each point (N, 3) m; UNLABELLED beyond the distance.
+
+    on_axis, when given, is called after each axis (a progress bar's step: a tree scan of millions of points
+    takes minutes)."""
     points = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
     nearest = np.full(len(points), np.inf)
     labels = np.full(len(points), UNLABELLED, dtype=np.int32)
@@ -87,19 +91,23 @@ def axis_labels(points_m: np.ndarray, plans: dict[int, AxisPlan], max_surface_di
             closer = surface < nearest[index]
             nearest[index[closer]] = surface[closer]
             labels[index[closer]] = axis_id
+        if on_axis is not None:
+            on_axis()
     labels[nearest > max_surface_distance_m] = UNLABELLED
     return labels
 
 
 def cut_branch_scans(points_m: np.ndarray, tree: SkeletalSpheres, config: BranchScanConfig = BranchScanConfig(),
-                     source: str = "scan") -> tuple[list[BranchScan], np.ndarray]:
+                     source: str = "scan", on_axis: Callable[[], None] | None = None
+                     ) -> tuple[list[BranchScan], np.ndarray]:
     """Each primary branch's scan (in the tree's order) and every point's axis label (N,), from a scan (N, 3) m.
 
-    ValueError naming source when too few points lie near the QSM (another frame or unit).
+    ValueError naming source when too few points lie near the QSM (another frame or unit); on_axis as
+    axis_labels'.
     """
     points = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
     plans = plan_tree(tree, config.build)
-    labels = axis_labels(points, plans, config.max_surface_distance_m)
+    labels = axis_labels(points, plans, config.max_surface_distance_m, on_axis=on_axis)
     labelled = float(np.mean(labels != UNLABELLED)) if len(labels) else 0.0
     if labelled < config.min_labelled_fraction:
         raise ValueError(f"{source}: {labelled:.0%} of its {len(points)} points lie within "
@@ -135,26 +143,24 @@ def _branch_file(out: Path, tree_id: str, branch_id: int) -> Path:
 
 
 def _write_outputs(out: Path, tree: SkeletalSpheres, branches: list[BranchScan], labels: np.ndarray,
-                   sources: dict, config: BranchScanConfig, progress: bool) -> tuple[int, list[str]]:
+                   sources: dict, config: BranchScanConfig) -> tuple[int, list[str]]:
     """Write the kept branches' PCDs, then the record and the QSM's traits; (branches written, skip lines)."""
     from real2sim.io_points import write_pcd
 
     out.mkdir(parents=True, exist_ok=True)
     written, skipped, records = 0, [], []
-    with progress_bar(len(branches), "branch scans", disable=not progress, unit="branch") as bar:
-        for branch in branches:
-            record = {"branch_id": str(branch.branch_id), "origin_m": branch.junction_m.tolist(),
-                      "crop_radius_m": branch.crop_radius_m, "points": len(branch.points_local_m)}
-            if len(branch.points_local_m) >= config.min_points:
-                path = _branch_file(out, tree.tree_id, branch.branch_id)
-                write_pcd(path, branch.points_local_m)
-                record["file"] = path.name
-                written += 1
-            else:
-                skipped.append(f"branch {branch.branch_id}: {len(branch.points_local_m)} points "
-                               f"(fewer than {config.min_points})")
-            records.append(record)
-            bar.update(1)
+    for branch in branches:
+        record = {"branch_id": str(branch.branch_id), "origin_m": branch.junction_m.tolist(),
+                  "crop_radius_m": branch.crop_radius_m, "points": len(branch.points_local_m)}
+        if len(branch.points_local_m) >= config.min_points:
+            path = _branch_file(out, tree.tree_id, branch.branch_id)
+            write_pcd(path, branch.points_local_m)
+            record["file"] = path.name
+            written += 1
+        else:
+            skipped.append(f"branch {branch.branch_id}: {len(branch.points_local_m)} points "
+                           f"(fewer than {config.min_points})")
+        records.append(record)
     summary = {"tree_id": tree.tree_id, "sources": sources, "config": asdict(config),
                "points": int(len(labels)), "labelled_points": int(np.sum(labels != UNLABELLED)),
                "branches": records}
@@ -185,12 +191,16 @@ def main(argv: list[str] | None = None) -> int:
     try:
         tree = read_qsm(args.qsm, args.tree_id)[0]
         points = read_points(args.scan)
-        branches, labels = cut_branch_scans(points, tree, config, source=str(args.scan))
+        bar = progress_bar(len(tree.axes), "label points", disable=args.no_progress, unit="axis")
+        try:
+            branches, labels = cut_branch_scans(points, tree, config, str(args.scan), lambda: bar.update(1))
+        finally:
+            bar.close()
     except (OSError, PointCloudFormatError, QSMFormatError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     sources = {"scan": str(args.scan), "qsm": str(args.qsm)}
-    written, skipped = _write_outputs(args.out, tree, branches, labels, sources, config, not args.no_progress)
+    written, skipped = _write_outputs(args.out, tree, branches, labels, sources, config)
     for line in skipped:
         print(f"skipped {line}")
     print(f"{written} branch scans of {len(branches)} primary branches ({np.mean(labels != UNLABELLED):.0%} of "

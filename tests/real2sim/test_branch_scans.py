@@ -64,7 +64,9 @@ def test_axis_labels_match_brute_force_and_give_each_surface_its_axis():
     plans = plan_tree(tree, BranchScanConfig().build)
     points, owners = _surface_points(tree, 4000, 0.001)
     stray = np.random.default_rng(1).uniform([-1, -1, 2.3], [1, 1, 3.0], (200, 3))  # above the crown
-    labels = axis_labels(np.vstack([points, stray]), plans, 0.05, chunk=500)
+    steps = []
+    labels = axis_labels(np.vstack([points, stray]), plans, 0.05, chunk=500, on_axis=lambda: steps.append(1))
+    assert len(steps) == len(plans)
     np.testing.assert_array_equal(labels, _brute_force_labels(np.vstack([points, stray]), plans, 0.05))
     assert np.all(labels[len(points):] == UNLABELLED)
     # Away from the junctions, where two surfaces meet, every point is its own axis's.
