@@ -33,7 +33,7 @@ from real2sim.dataset_config import DatasetConfig
 from real2sim.ground_truth import junction_crop
 from real2sim.orchard_scene import TARGET_TREE
 from real2sim.partials import crop_sample
-from real2sim.polyline import interpolate_at_arc, nearest_on_polyline
+from real2sim.polyline import tube_offset_m
 from real2sim.progress import progress_bar
 from real2sim.reference_traits import reference_branch_traits
 from real2sim.scanner import LabelledScan
@@ -84,13 +84,10 @@ def axis_labels(points_m: np.ndarray, plans: dict[int, AxisPlan], max_surface_di
         pad = float(plan.radii_m.max()) + max_surface_distance_m
         low, high = plan.points_m.min(axis=0) - pad, plan.points_m.max(axis=0) + pad
         candidates = np.flatnonzero(np.all((points >= low) & (points <= high), axis=1))
-        for start in range(0, len(candidates), chunk):
-            index = candidates[start:start + chunk]
-            _, arc, axis_distance = nearest_on_polyline(plan.points_m, points[index])
-            surface = np.abs(axis_distance - interpolate_at_arc(plan.points_m, plan.radii_m, arc))
-            closer = surface < nearest[index]
-            nearest[index[closer]] = surface[closer]
-            labels[index[closer]] = axis_id
+        surface = np.abs(tube_offset_m(plan.points_m, plan.radii_m, points[candidates], chunk))
+        closer = surface < nearest[candidates]
+        nearest[candidates[closer]] = surface[closer]
+        labels[candidates[closer]] = axis_id
         if on_axis is not None:
             on_axis()
     labels[nearest > max_surface_distance_m] = UNLABELLED

@@ -69,15 +69,18 @@ def nearest_on_polyline(points_m: np.ndarray, query_m: np.ndarray) -> tuple[np.n
     return foot, arc, np.linalg.norm(query_m - foot, axis=1)
 
 
+def tube_offset_m(points_m: np.ndarray, radii_m: np.ndarray, query_m: np.ndarray, chunk: int = 4096) -> np.ndarray:
+    """Each query's (k, 3) distance (k,) m from the polyline less the tube's linear radius (n,) there: < 0 inside."""
+    offset = np.empty(len(query_m))
+    for start in range(0, len(query_m), chunk):
+        _, arc, distance = nearest_on_polyline(points_m, query_m[start:start + chunk])
+        offset[start:start + chunk] = distance - interpolate_at_arc(points_m, radii_m, arc)
+    return offset
+
+
 def inside_tube(points_m: np.ndarray, radii_m: np.ndarray, query_m: np.ndarray, chunk: int = 4096) -> np.ndarray:
     """Which queries (k, 3) lie strictly inside the tube swept by a polyline with linear radii (n,)."""
-    inside = np.zeros(len(query_m), dtype=bool)
-    for start in range(0, len(query_m), chunk):
-        q = query_m[start:start + chunk]
-        _, arc, distance = nearest_on_polyline(points_m, q)
-        radius = interpolate_at_arc(points_m, radii_m, arc)
-        inside[start:start + chunk] = distance < radius
-    return inside
+    return tube_offset_m(points_m, radii_m, query_m, chunk) < 0
 
 
 def order_along_curve(points_m: np.ndarray, start_near_m: np.ndarray | None = None) -> np.ndarray:

@@ -33,3 +33,17 @@ def test_the_junction_decides_the_start_over_the_radii():
 def test_tiny_inputs():
     assert order_along_curve(np.zeros((1, 3))).tolist() == [0]
     assert sorted(order_along_curve(np.array([[0, 0, 1.0], [0, 0, 0], [0, 0, 2]])).tolist()) == [0, 1, 2]
+
+
+def test_tube_offset_is_the_radial_distance_less_the_linear_radius_and_its_sign_says_inside():
+    from real2sim.polyline import inside_tube, tube_offset_m
+
+    axis = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.5], [0.0, 0.0, 1.0]])
+    radii = np.array([0.05, 0.03, 0.01])  # linear in arc: 0.05 - 0.04 z
+    rng = np.random.default_rng(2)
+    z = rng.uniform(0.0, 1.0, 500)
+    angle, radial = rng.uniform(0, 2 * np.pi, 500), rng.uniform(0.0, 0.1, 500)
+    query = np.column_stack([radial * np.cos(angle), radial * np.sin(angle), z])
+    expected = radial - (0.05 - 0.04 * z)
+    np.testing.assert_allclose(tube_offset_m(axis, radii, query, chunk=64), expected, atol=1e-12)
+    np.testing.assert_array_equal(inside_tube(axis, radii, query), expected < 0)
