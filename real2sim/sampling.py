@@ -43,3 +43,17 @@ def resample_indices(n: int, points: int, rng: np.random.Generator) -> np.ndarra
         return rng.choice(n, size=points, replace=False)
     idx = np.concatenate([np.arange(n), rng.integers(0, n, size=points - n)])
     return rng.permutation(idx)
+
+
+def voxel_thin_indices(points_m: np.ndarray, voxel_m: float, rng: np.random.Generator) -> np.ndarray:
+    """Sorted indices (K,) of one point drawn at random from each occupied voxel (edge voxel_m, metres) of a cloud
+    (N, 3): the cloud as a sparser scanner, or a farther one, would have sampled the same surface."""
+    if not voxel_m > 0:
+        raise ValueError(f"voxel_m must be > 0, got {voxel_m}")
+    points = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+    if len(points) == 0:
+        return np.zeros(0, dtype=np.int64)
+    voxel = np.floor((points - points.min(axis=0)) / voxel_m).astype(np.int64)  # from the corner: no overflow
+    order = rng.permutation(len(points))
+    _, first = np.unique(voxel[order], axis=0, return_index=True)
+    return np.sort(order[first])

@@ -53,6 +53,18 @@ class TrainSettings:
     # Validation, the checkpoints and inference push from the start.
     dense_outside_skeleton_from_epoch: int = 0
     fscore_threshold_m: float = 0.01  # in normalised units for validation; evaluate reports metres
+    # The share of training items whose partial view is first thinned to one random point per voxel, of an
+    # edge drawn log-uniformly from thin_voxel_m (metres): a sparser scanner, or the same one farther away.
+    # The simulated views lie 1.3-1.9 mm apart, and a real TLS tree scan 9 mm (docs/onnx.md, session 51).
+    thin_fraction: float = 0.0
+    thin_voxel_m: tuple[float, float] = (0.004, 0.02)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.thin_fraction <= 1.0:
+            raise ValueError(f"thin_fraction must be in [0, 1], got {self.thin_fraction}")
+        edges = tuple(self.thin_voxel_m)
+        if len(edges) != 2 or not 0 < edges[0] <= edges[1]:
+            raise ValueError(f"thin_voxel_m must be [smallest, largest] voxel edges > 0, got {list(edges)}")
 
 
 @dataclass(frozen=True)

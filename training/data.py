@@ -26,7 +26,8 @@ from torch.utils.data import Dataset
 from real2sim.dataset import MANIFEST_FILE, PLAN_FILE, SPLITS, DatasetError, read_layout
 from real2sim.io_points import read_points
 from real2sim.normalization import normalization_from_partial
-from real2sim.sampling import resample_indices  # the one implementation, shared with the ONNX runtime
+from real2sim.sampling import resample_indices, voxel_thin_indices  # resampling: the ONNX runtime's rule too
+from training.config import TrainSettings
 
 __all__ = ["BranchDataset", "resample_indices", "collate", "INPUT_POINTS", "COMPLETE_POINTS", "SKELETON_POINTS"]
 
@@ -67,19 +68,24 @@ class BranchDataset(Dataset):
     mirror acts in metres before normalising, so ``center``/``scale`` invert to the mirrored
     metres. With ``rotate_about_z`` the augmented item is then turned about the vertical axis
     through the junction by an angle uniform in [0, 360) degrees, drawn after the mirror so that
-    the view, subset and mirror stay those of an item without it. Nothing is cached: each item
-    reads its files (memory stays flat with dataset size).
+    the view, subset and mirror stay those of an item without it. With ``thin_fraction`` > 0 that
+    share of augmented items has its view thinned, before resampling, to one random point per voxel
+    of an edge drawn log-uniformly from ``thin_voxel_m`` (metres), from a stream of its own, so that
+    an item that is not thinned is the item without it. Nothing is cached: each item reads its files
+    (memory stays flat with dataset size).
     """
 
     def __init__(self, root, split: str = "train", points: int = INPUT_POINTS, *, seed: int = 0,
                  augment: bool | None = None, mirror_prob: float = 0.5, rotate_about_z: bool = False,
-                 views: int | None = None) -> None:
+                 views: int | None = None, thin_fraction: float = 0.0,
+                 thin_voxel_m: tuple[float, float] = TrainSettings.thin_voxel_m) -> None:
         if split not in SPLITS:
             raise ValueError(f"split {split!r} must be one of {', '.join(SPLITS)}")
         if int(points) < 1:
             raise ValueError(f"points must be >= 1, got {points}")
         if not 0.0 <= float(mirror_prob) <= 1.0:
             raise ValueError(f"mirror_prob must be in [0, 1], got {mirror_prob}")
+        TrainSettings(thin_fraction=thin_fraction, thin_voxel_m=thin_voxel_m)  # the one check of both
         self.root = Path(root)
         self.layout = read_layout(self.root)
         self.split = split
@@ -88,6 +94,8 @@ class BranchDataset(Dataset):
         self.augment = (split == "train") if augment is None else bool(augment)
         self.mirror_prob = float(mirror_prob)
         self.rotate_about_z = bool(rotate_about_z)
+        self.thin_fraction = float(thin_fraction)
+        self.thin_voxel_m = (float(thin_voxel_m[0]), float(thin_voxel_m[1]))
         self.views = views if views is not None else _views_of(self.root)  # None: count the files per item
         self.sample_ids = self._read_index()
         self.epoch = 0
@@ -140,6 +148,8 @@ class BranchDataset(Dataset):
         partial = read_points(self.layout.partial_path(self.split, sid, view))
         if len(partial) < 1:
             raise DatasetError(f"{self.layout.partial_path(self.split, sid, view)}: holds no points")
+        if self.augment and self.thin_fraction > 0:
+            partial = self._thinned(partial, index)
         partial = partial[resample_indices(len(partial), self.points, rng)]
         complete_path = self.layout.complete_path(self.split, sid)
         complete = read_points(complete_path)
@@ -171,6 +181,17 @@ class BranchDataset(Dataset):
             "view": torch.tensor(view, dtype=torch.int64),
             "sample_id": sid,
         }
+
+
+    def _thinned(self, partial: np.ndarray, index: int) -> np.ndarray:
+        rng = np.random.default_rng([self.seed, self.epoch, index, _THIN_STREAM])
+        if rng.random() >= self.thin_fraction:
+            return partial
+        voxel_m = float(np.exp(rng.uniform(*np.log(self.thin_voxel_m))))
+        return partial[voxel_thin_indices(partial, voxel_m, rng)]
+
+
+_THIN_STREAM = 1  # the thinning's own draws: the item stream's view, subset and mirror stay as they were
 
 
 def _about_z(angle_rad: float) -> np.ndarray:

@@ -331,7 +331,8 @@ def make_loaders(data: Path, config: TrainingConfig, world: int, rank: int):
     from training.data import BranchDataset, collate
 
     train_set = BranchDataset(data, "train", config.model.input_points, augment=True, seed=config.train.seed,
-                              rotate_about_z=config.train.rotate_about_z)
+                              rotate_about_z=config.train.rotate_about_z, thin_fraction=config.train.thin_fraction,
+                              thin_voxel_m=config.train.thin_voxel_m)
     val_set = BranchDataset(data, "val", config.model.input_points, augment=False, seed=config.train.seed)
     if len(val_set) == 0:
         val_set = BranchDataset(data, "train", config.model.input_points, augment=False, seed=config.train.seed)

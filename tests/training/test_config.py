@@ -68,6 +68,15 @@ def test_a_section_that_is_not_a_table_is_refused_by_name(tmp_path):
         load_config(write(tmp_path / "odd.toml", "train = 3\n"))
 
 
+def test_the_thinning_settings_are_read_and_bad_ones_refused_by_name(tmp_path):
+    config = load_config(write(tmp_path / "thin.toml", "[train]\nthin_fraction = 0.5\nthin_voxel_m = [0.003, 0.01]\n"))
+    assert (config.train.thin_fraction, config.train.thin_voxel_m) == (0.5, (0.003, 0.01))
+    with pytest.raises(ConfigError, match=r"bad\.toml: \[train\]: thin_fraction must be in \[0, 1\], got 1\.5"):
+        load_config(write(tmp_path / "bad.toml", "[train]\nthin_fraction = 1.5\n"))
+    with pytest.raises(ConfigError, match=r"bad\.toml: \[train\]: thin_voxel_m must be .* got \[0\.01\]"):
+        load_config(write(tmp_path / "bad.toml", "[train]\nthin_voxel_m = [0.01]\n"))
+
+
 def changed(a, b) -> dict:
     """{key: (a's value, b's value)} for the keys of two settings dataclasses whose values differ."""
     from dataclasses import asdict

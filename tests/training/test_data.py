@@ -224,3 +224,55 @@ def test_augmentation_defaults_to_train_only(dataset_root):
     assert BranchDataset(dataset_root, "test").sample_ids == []
     with pytest.raises(ValueError):
         BranchDataset(dataset_root, "training")
+
+
+def _view_indices(item, partial):
+    """The indices into the view's points (N, 3) of an item's resampled partial, each once."""
+    back = _metres(item, "partial").numpy()
+    d = np.sqrt(((back[:, None, :] - partial[None, :, :]) ** 2).sum(-1))
+    assert d.min(axis=1).max() < 1e-5  # every input point is a point of the view
+    return np.unique(d.argmin(axis=1))
+
+
+def test_thinning_keeps_one_point_per_voxel_of_the_view(dataset_root):
+    voxel_m = 0.006
+    thinned = BranchDataset(dataset_root, "train", augment=True, mirror_prob=0.0, thin_fraction=1.0,
+                            thin_voxel_m=(voxel_m, voxel_m))
+    plain = BranchDataset(dataset_root, "train", augment=True, mirror_prob=0.0)
+    layout = read_layout(dataset_root)
+    for epoch in range(3):
+        thinned.set_epoch(epoch)
+        plain.set_epoch(epoch)
+        for i in range(len(thinned)):
+            item, reference = thinned[i], plain[i]
+            assert int(item["view"]) == int(reference["view"])
+            partial = read_points(layout.partial_path("train", item["sample_id"], int(item["view"])))
+            kept = _view_indices(item, partial)
+            voxel = np.floor((partial - partial.min(axis=0)) / voxel_m).astype(int)
+            occupied = {tuple(v) for v in voxel}
+            assert len(kept) == len(occupied) < len(partial)  # one point from each occupied voxel
+            assert {tuple(v) for v in voxel[kept]} == occupied
+            assert item["partial"].shape == (2048, 3)  # resampled with repeats, as the runtime does
+            for key in ("complete", "skeleton", "skeleton_radii"):  # the targets are the branch's, unthinned
+                np.testing.assert_allclose(_metres(item, key).numpy(), _metres(reference, key).numpy(), atol=2e-5)
+
+
+def test_thinning_a_share_of_items_leaves_the_others_as_they_were(dataset_root):
+    share = BranchDataset(dataset_root, "train", augment=True, thin_fraction=0.5)
+    plain = BranchDataset(dataset_root, "train", augment=True)
+    thinned_count = 0
+    for epoch in range(12):
+        share.set_epoch(epoch)
+        plain.set_epoch(epoch)
+        for i in range(len(share)):
+            a, b = share[i], plain[i]
+            if torch.equal(a["partial"], b["partial"]):
+                assert torch.equal(a["complete"], b["complete"]) and torch.equal(a["center"], b["center"])
+            else:
+                thinned_count += 1
+                assert len(torch.unique(a["partial"], dim=0)) < len(torch.unique(b["partial"], dim=0))
+    assert 4 <= thinned_count <= 20  # about half of 24
+    never = BranchDataset(dataset_root, "val", thin_fraction=1.0)
+    assert torch.equal(never[0]["partial"], BranchDataset(dataset_root, "val")[0]["partial"])
+    with pytest.raises(ValueError, match="thin_voxel_m"):
+        BranchDataset(dataset_root, "train", thin_fraction=0.5, thin_voxel_m=(0.01, 0.004))
