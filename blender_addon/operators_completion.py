@@ -1,4 +1,5 @@
-"""Completion panel operators: import real scans, complete branch clouds with an ONNX model."""
+"""Completion panel operators: import real scans, cut them into branches by a QSM, complete branch clouds with an
+ONNX model."""
 
 from __future__ import annotations
 
@@ -62,6 +63,63 @@ class REAL2SIM_OT_import_points(bpy.types.Operator, ImportHelper):
         select_only(context, [obj])
         self.report({"INFO"}, f"imported {len(points)} points from {path.name}")
         return {"FINISHED"}
+
+
+class REAL2SIM_OT_cut_branches(SteppedOperator, bpy.types.Operator):
+    """Cut the selected whole-tree scan into branch scans by the selected tree, built from the QSM fitted to that
+    scan: a <tree>_b<NNN> cloud per primary branch (and the trunk's points), labelled as Scan labels its clouds"""
+
+    bl_idname = "real2sim.cut_branches"
+    bl_label = "Cut Branches by QSM"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def steps(self, context):
+        from headless.cut_scans import cut_scan_objects, scan_in_spheres_frame
+        from headless.tree_objects import qsm_to_world, tree_spheres
+        from real2sim.branch_scans import BranchScanConfig, branch_scans_from_labels, iter_axis_labels
+        from real2sim.build_plan import plan_tree
+
+        settings, scene = settings_of(context), context.scene
+        tree_object = self.tree_of(context)
+        scans = selected_clouds(context)
+        try:
+            config = config_from(settings, BranchScanConfig, "cut_")
+            spheres_to_world = qsm_to_world(tree_object)
+            spheres = tree_spheres(tree_object)
+        except ValueError as error:
+            raise JobError(f"{tree_object.name}: {error}") from None
+        # Cut where the QSM was fitted, its spheres' frame: the tree object may have been moved since.
+        points = scan_in_spheres_frame(scans, spheres_to_world)
+        plans = plan_tree(spheres, config.build)
+        for done, labels in enumerate(iter_axis_labels(points, plans, config.max_surface_distance_m), start=1):
+            yield 0.95 * done / len(plans)
+        try:
+            branches = branch_scans_from_labels(points, labels, spheres, plans, config,
+                                                " + ".join(obj.name for obj in scans))
+        except ValueError as error:
+            raise JobError(str(error)) from None
+        collection = bpy.data.collections.new(f"Cut {spheres.tree_id}")
+        scene.collection.children.link(collection)
+        self.made, self.skipped = cut_scan_objects(tree_object, spheres, spheres_to_world, points, labels, branches,
+                                                   config.min_points, collection, settings.point_radius_m)
+        self.labelled, self.total = int(np.sum(labels >= 0)), len(points)
+
+    def tree_of(self, context) -> bpy.types.Object:
+        from headless.tree_objects import is_tree
+
+        trees = [obj for obj in context.selected_objects if is_tree(obj)]
+        if len(trees) != 1:
+            raise JobError("select the whole-tree scan and the one tree built (Build Tree) from its QSM")
+        return trees[0]
+
+    def finished(self, context):
+        from headless.scan_stations import BRANCH_SCAN
+
+        branches = [obj for obj in self.made if obj.get(KIND) == BRANCH_SCAN]
+        select_only(context, branches)
+        skipped = f"; skipped {', '.join(self.skipped)}" if self.skipped else ""
+        self.report({"INFO"}, f"cut {len(branches)} branch scan(s) from the {self.labelled} of {self.total} points "
+                              f"near the QSM{skipped}")
 
 
 def model_path(settings, context) -> Path:
@@ -162,4 +220,4 @@ class REAL2SIM_OT_complete(SteppedOperator, bpy.types.Operator):
                               f"{self.model.path.name} ({self.model.variant})")
 
 
-CLASSES = (REAL2SIM_OT_import_points, REAL2SIM_OT_complete)
+CLASSES = (REAL2SIM_OT_import_points, REAL2SIM_OT_cut_branches, REAL2SIM_OT_complete)

@@ -98,6 +98,8 @@ class REAL2SIM_PT_completion(_Real2SimPanel, bpy.types.Panel):
     def draw(self, context):
         layout, settings = self.layout, settings_of(context)
         layout.operator("real2sim.import_points", icon="IMPORT")
+        layout.prop(settings, "cut_max_surface_distance_m")
+        layout.operator("real2sim.cut_branches", icon="MOD_EXPLODE")
         from .preferences import bundled_model_path, preferences
 
         layout.prop(settings, "model_source", expand=True)

@@ -10,6 +10,7 @@ from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProp
                        StringProperty)
 
 from onnx_export.runtime import CompletionReading
+from real2sim.branch_scans import BranchScanConfig
 from real2sim.config import BuildConfig
 from real2sim.dataset_config import PRESETS, DatasetConfig, preset_config
 from real2sim.pruning import PruningRules
@@ -158,6 +159,7 @@ def _settings_class() -> type:
         "dataset_seed": IntProperty(name="Seed", default=0, min=0),
         "dataset_name": StringProperty(name="Name", description="PCN index name (default: the folder name)"),
         # Completion
+        **dataclass_properties(BranchScanConfig, "cut_", only=("max_surface_distance_m",)),
         "model_source": EnumProperty(name="Model", items=[
             ("DEFAULT", "Default", "the model of the add-on preferences, else the bundled one"),
             ("FILE", "File", "any .onnx exported by onnx_export.export")], default="DEFAULT"),

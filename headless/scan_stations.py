@@ -103,11 +103,18 @@ def scan_objects(tree_object: bpy.types.Object, target: ScanTarget, scan: Labell
                       "ghost": scan.ghost[rows]}
         obj = point_cloud_object(name, scan.points_m[rows], collection, attributes,
                                  branch_colors(scan.branch_id[rows], trunk_id), point_radius_m)
-        obj[KIND] = "trunk_scan" if primary == trunk_id else BRANCH_SCAN
-        obj["real2sim_tree_id"] = tree_id
-        obj["real2sim_tree_object"] = tree_object.name
-        obj["real2sim_branch_id"] = primary
-        if primary in structure["junctions_m"]:
-            obj["real2sim_junction_m"] = [float(x) for x in structure["junctions_m"][primary]]
+        tag_scan_cloud(obj, tree_object, tree_id, primary, structure["junctions_m"].get(primary))
         objects.append(obj)
     return objects
+
+
+def tag_scan_cloud(obj: bpy.types.Object, tree_object: bpy.types.Object, tree_id: str, primary: int,
+                   junction_m: np.ndarray | None) -> None:
+    """Label a scan cloud for the later steps: a branch's (with its junction, world metres) or, without one, the
+    trunk's; its tree object and ids."""
+    obj[KIND] = "trunk_scan" if junction_m is None else BRANCH_SCAN
+    obj["real2sim_tree_id"] = tree_id
+    obj["real2sim_tree_object"] = tree_object.name
+    obj["real2sim_branch_id"] = int(primary)
+    if junction_m is not None:
+        obj["real2sim_junction_m"] = [float(x) for x in junction_m]

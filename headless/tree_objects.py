@@ -19,7 +19,7 @@ from headless.point_cloud_objects import color_material, write_colors
 from real2sim.build_plan import AxisPlan
 from real2sim.config import BuildConfig
 from real2sim.display_colors import branch_colors
-from real2sim.qsm_native import native_csv_text
+from real2sim.qsm_native import native_csv_text, native_csv_trees
 from real2sim.skeleton import SkeletalSpheres
 
 KIND = "real2sim_kind"
@@ -60,6 +60,7 @@ def structure_record(built: BuiltTree, origin_m: np.ndarray) -> dict:
     trunk = plans[trunk_id]
     return {
         "tree_id": built.tree_id,
+        "origin_m": np.asarray(origin_m, dtype=np.float64).tolist(),  # the spheres' frame point at the object's origin
         "trunk_id": trunk_id,
         "primary_of": {str(a): p for a, p in primaries.items()},
         "junctions_m": {str(a): (plans[a].junction_m - origin_m).tolist() for a, p in primaries.items()
@@ -86,6 +87,23 @@ def tree_structure(obj: bpy.types.Object) -> dict:
         "trunk_centers_m": to_world(record["trunk_centers_m"]),
         "trunk_radii_m": np.asarray(record["trunk_radii_m"], dtype=np.float64),
     }
+
+
+def tree_spheres(obj: bpy.types.Object) -> SkeletalSpheres:
+    """The skeletal spheres a tree object was built from, in their own frame (the QSM's: qsm_to_world maps it)."""
+    return native_csv_trees(obj[SPHERES_CSV], obj.name)[0]
+
+
+def qsm_to_world(obj: bpy.types.Object) -> np.ndarray:
+    """The (4, 4) matrix from a tree object's spheres frame to the world: the object's matrix after its origin.
+
+    ValueError for a tree built before the record kept its origin (build it again)."""
+    record = json.loads(obj[TREE_RECORD])
+    if "origin_m" not in record:
+        raise ValueError(f"{obj.name} was built by an older Real2Sim, whose record lacks its origin: build it again")
+    from_origin = np.eye(4)
+    from_origin[:3, 3] = -np.asarray(record["origin_m"], dtype=np.float64)
+    return np.array(obj.matrix_world, dtype=np.float64) @ from_origin
 
 
 def face_branch_ids(obj: bpy.types.Object) -> np.ndarray:

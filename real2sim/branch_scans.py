@@ -22,7 +22,7 @@ import json
 import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -40,7 +40,8 @@ from real2sim.scanner import LabelledScan
 from real2sim.skeleton import SkeletalSpheres
 from real2sim.traits import write_traits_csv
 
-__all__ = ["BranchScanConfig", "BranchScan", "axis_labels", "cut_branch_scans", "qsm_branch_rows", "main"]
+__all__ = ["BranchScanConfig", "BranchScan", "axis_labels", "iter_axis_labels", "cut_branch_scans",
+           "branch_scans_from_labels", "qsm_branch_rows", "main"]
 
 UNLABELLED = -1
 
@@ -62,12 +63,14 @@ class BranchScanConfig:
 
 @dataclass(frozen=True)
 class BranchScan:
-    """One primary branch's scan: points (N, 3) float32 in its branch-local frame (world = local + junction_m)."""
+    """One primary branch's scan: points (N, 3) float32 in its branch-local frame (world = local + junction_m) and
+    the axis (N,) int32 each point was labelled with (the branch, a sub-branch, or the parent near the junction)."""
 
     branch_id: int
     points_local_m: np.ndarray
     junction_m: np.ndarray
     crop_radius_m: float
+    axis_ids: np.ndarray
 
 
 def axis_labels(points_m: np.ndarray, plans: dict[int, AxisPlan], max_surface_distance_m: float,
@@ -76,6 +79,16 @@ def axis_labels(points_m: np.ndarray, plans: dict[int, AxisPlan], max_surface_di
 
     on_axis, when given, is called after each axis (a progress bar's step: a tree scan of millions of points
     takes minutes)."""
+    for labels in iter_axis_labels(points_m, plans, max_surface_distance_m, chunk):
+        if on_axis is not None:
+            on_axis()
+    return labels
+
+
+def iter_axis_labels(points_m: np.ndarray, plans: dict[int, AxisPlan], max_surface_distance_m: float,
+                     chunk: int = 4096) -> Iterator[np.ndarray]:
+    """axis_labels' labels (N,) as they stand after each axis in turn, one yield per axis (len(plans) >= 1); the
+    last is axis_labels'. For callers that step (a Blender operator's progress bar)."""
     points = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
     nearest = np.full(len(points), np.inf)
     labels = np.full(len(points), UNLABELLED, dtype=np.int32)
@@ -88,10 +101,7 @@ def axis_labels(points_m: np.ndarray, plans: dict[int, AxisPlan], max_surface_di
         closer = surface < nearest[candidates]
         nearest[candidates[closer]] = surface[closer]
         labels[candidates[closer]] = axis_id
-        if on_axis is not None:
-            on_axis()
-    labels[nearest > max_surface_distance_m] = UNLABELLED
-    return labels
+        yield np.where(nearest > max_surface_distance_m, UNLABELLED, labels).astype(np.int32)
 
 
 def cut_branch_scans(points_m: np.ndarray, tree: SkeletalSpheres, config: BranchScanConfig = BranchScanConfig(),
@@ -102,9 +112,17 @@ def cut_branch_scans(points_m: np.ndarray, tree: SkeletalSpheres, config: Branch
     ValueError naming source when too few points lie near the QSM (another frame or unit); on_axis as
     axis_labels'.
     """
-    points = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
     plans = plan_tree(tree, config.build)
-    labels = axis_labels(points, plans, config.max_surface_distance_m, on_axis=on_axis)
+    labels = axis_labels(points_m, plans, config.max_surface_distance_m, on_axis=on_axis)
+    return branch_scans_from_labels(points_m, labels, tree, plans, config, source), labels
+
+
+def branch_scans_from_labels(points_m: np.ndarray, labels: np.ndarray, tree: SkeletalSpheres,
+                             plans: dict[int, AxisPlan], config: BranchScanConfig = BranchScanConfig(),
+                             source: str = "scan") -> list[BranchScan]:
+    """Each primary branch's scan (in the tree's order) from a scan (N, 3) m, its axis labels (N,) and the plans
+    (plan_tree(tree, config.build)) they were labelled by; ValueError naming source as cut_branch_scans'."""
+    points = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
     labelled = float(np.mean(labels != UNLABELLED)) if len(labels) else 0.0
     if labelled < config.min_labelled_fraction:
         raise ValueError(f"{source}: {labelled:.0%} of its {len(points)} points lie within "
@@ -116,9 +134,10 @@ def cut_branch_scans(points_m: np.ndarray, tree: SkeletalSpheres, config: Branch
     branches = []
     for axis in tree.primary_branches:
         junction, crop_radius = junction_crop(plans, axis.axis_id, config.build)
-        local, _ = crop_sample(scan, descendants(plans, axis.axis_id), axis.parent_axis_id, junction, crop_radius)
-        branches.append(BranchScan(axis.axis_id, local, np.asarray(junction, dtype=np.float64), float(crop_radius)))
-    return branches, labels
+        local, kept = crop_sample(scan, descendants(plans, axis.axis_id), axis.parent_axis_id, junction, crop_radius)
+        branches.append(BranchScan(axis.axis_id, local, np.asarray(junction, dtype=np.float64), float(crop_radius),
+                                   kept["branch_id"]))
+    return branches
 
 
 def qsm_branch_rows(tree: SkeletalSpheres, config: BranchScanConfig = BranchScanConfig()) -> list[dict]:

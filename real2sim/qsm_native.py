@@ -27,11 +27,20 @@ def read_native_csv(path: str | Path) -> list[SkeletalSpheres]:
     """Read a native skeletal-sphere CSV into trees (one file may hold several tree_ids)."""
     path = Path(path)
     with open(path, newline="", encoding="utf-8-sig") as f:
-        reader = csv.reader(f)
-        header = tuple(c.strip() for c in next(reader, ()))
-        if header != NATIVE_COLUMNS:
-            raise QSMFormatError(f"{path}: row 1: header is {','.join(header)!r}; expected {','.join(NATIVE_COLUMNS)!r}")
-        records = [(reader.line_num, row) for row in reader if any(c.strip() for c in row)]
+        return _read_trees(f, path)
+
+
+def native_csv_trees(text: str, source: str) -> list[SkeletalSpheres]:
+    """The trees of native CSV text (native_csv_text's, as a built tree object keeps it); errors name source."""
+    return _read_trees(io.StringIO(text, newline=""), Path(source))
+
+
+def _read_trees(lines, path: Path) -> list[SkeletalSpheres]:
+    reader = csv.reader(lines)
+    header = tuple(c.strip() for c in next(reader, ()))
+    if header != NATIVE_COLUMNS:
+        raise QSMFormatError(f"{path}: row 1: header is {','.join(header)!r}; expected {','.join(NATIVE_COLUMNS)!r}")
+    records = [(reader.line_num, row) for row in reader if any(c.strip() for c in row)]
     if not records:
         raise QSMFormatError(f"{path}: the file has a header but no spheres")
     return trees_from_table(_parse_records(records, path), str(path))

@@ -145,6 +145,63 @@ def test_scan_uses_the_moved_station(loop):
     assert abs(seen_azimuth - moved) < abs(seen_azimuth - placed)
 
 
+def test_cut_branches_by_qsm_labels_a_whole_tree_scan_as_the_scan_does(loop):
+    from mathutils import Matrix
+    from scipy.spatial import cKDTree
+
+    from blender_addon.operators_traits import branch_inputs
+    from headless.point_cloud_objects import point_attribute, point_cloud_object, points_world
+    from headless.tree_objects import tree_structure
+    from real2sim.traits import measure_branch
+
+    tree, scene = loop["tree"], bpy.context.scene
+    simulated = {int(o["real2sim_branch_id"]): o for o in branch_clouds()}
+    trunk_scan = bpy.data.objects["tree_000_trunk_scan"]
+    before_mm = {b: measure_branch(**branch_inputs(o, scene)).diameter_mm for b, o in simulated.items()}
+    stray = np.random.default_rng(2).uniform([-2, -2, 4.5], [2, 2, 6.0], (500, 3))  # birds, not tree
+    whole = np.concatenate([*(points_world(o) for o in simulated.values()), points_world(trunk_scan), stray])
+    scan = point_cloud_object("whole_scan", whole, scene.collection)
+    scan["real2sim_kind"] = "imported"
+    bpy.context.view_layer.update()  # a new object's world matrix is set at the next update
+    # The user moved the tree and its scan together after building it: the cut follows the tree object.
+    moved, unmoved = Matrix.Translation((5.0, -3.0, 0.2)) @ Matrix.Rotation(0.5, 4, "Z"), tree.matrix_world.copy()
+    tree.matrix_world, scan.matrix_world = moved @ unmoved, moved @ scan.matrix_world
+    bpy.context.view_layer.update()
+    to_moved = np.array(moved)
+    try:
+        select([scan, tree])
+        assert bpy.ops.real2sim.cut_branches() == {"FINISHED"}
+        made = list(bpy.data.collections["Cut tree_000"].objects)
+        cut = {int(o["real2sim_branch_id"]): o for o in made if o.get("real2sim_kind") == "branch_scan"}
+        assert set(bpy.context.selected_objects) == set(cut.values())
+        assert set(cut) == {b for b, o in simulated.items() if len(o.data.vertices) >= 64}
+        junctions = tree_structure(tree)["junctions_m"]
+        for branch, obj in cut.items():
+            assert obj["real2sim_tree_object"] == tree.name and obj["real2sim_tree_id"] == "tree_000"
+            np.testing.assert_allclose(obj["real2sim_junction_m"], junctions[branch], atol=0.01)
+            points = points_world(obj)
+            labels = point_attribute(obj, "branch_id")
+            # The branch's own returns, as the simulation labelled them, are in its cut cloud...
+            own = points_world(simulated[branch]) @ to_moved[:3, :3].T + to_moved[:3, 3]
+            gap, _ = cKDTree(points).query(own)
+            assert np.mean(gap < 1e-4) > 0.95, obj.name
+            # ...with the trunk's near the junction only, and no bird.
+            on_trunk = labels == tree_structure(tree)["trunk_id"]
+            reach = np.linalg.norm(points[on_trunk] - np.asarray(obj["real2sim_junction_m"]), axis=1)
+            assert len(reach) == 0 or reach.max() < 0.5
+            assert points[:, 2].max() < stray[:, 2].min() + to_moved[2, 3]
+        # The cut clouds read the diameters the scan's own clouds read (the trunk, from the moved tree object).
+        biggest = max(cut, key=lambda b: len(cut[b].data.vertices))
+        after_mm = measure_branch(**branch_inputs(cut[biggest], scene)).diameter_mm
+        assert after_mm == pytest.approx(before_mm[biggest], abs=1.0)
+        assert bpy.data.objects.get("tree_000_trunk_scan.001") in made
+    finally:
+        tree.matrix_world = unmoved
+        bpy.data.batch_remove([*bpy.data.collections["Cut tree_000"].objects, scan])
+        bpy.data.collections.remove(bpy.data.collections["Cut tree_000"])
+        bpy.context.view_layer.update()
+
+
 def test_export_dataset_writes_a_dataset_that_passes_the_check(loop):
     from real2sim.dataset import check_dataset
 

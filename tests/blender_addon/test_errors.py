@@ -77,6 +77,26 @@ def test_a_tree_without_stations_is_not_scanned(scene):
     refused(bpy.ops.real2sim.scan, "no stations")
 
 
+def test_cut_branches_needs_one_tree_and_a_scan_in_its_frame(scene):
+    import json
+
+    from headless.tree_objects import TREE_RECORD
+
+    assert bpy.ops.real2sim.build_tree() == {"FINISHED"}
+    tree = bpy.data.objects["tree_000_tree"]
+    select([tree])
+    refused(bpy.ops.real2sim.cut_branches, "select one or more point cloud")
+    far = cloud("far_scan", branch_points() + [100.0, 0.0, 0.0])
+    select([far])
+    refused(bpy.ops.real2sim.cut_branches, "select the whole-tree scan and the one tree built")
+    select([far, tree])
+    refused(bpy.ops.real2sim.cut_branches, r"far_scan: 0% of its 600 points lie within 0.05 m .* same frame and units")
+    record = json.loads(tree[TREE_RECORD])
+    del record["origin_m"]
+    tree[TREE_RECORD] = json.dumps(record)
+    refused(bpy.ops.real2sim.cut_branches, "tree_000_tree was built by an older Real2Sim.*build it again")
+
+
 def test_a_mismatched_model_is_refused_with_the_reason(scene, tiny_models):
     pytest.importorskip("onnxruntime")
     select([cloud("branch", branch_points())])
@@ -124,7 +144,7 @@ def test_every_operator_that_changes_the_scene_can_be_undone():
 
     operators = [c for c in classes() if issubclass(c, bpy.types.Operator)]
     scene_changing = [c for c in operators if c.bl_idname not in ("real2sim.export_dataset", "real2sim.export_traits")]
-    assert len(scene_changing) == 8
+    assert len(scene_changing) == 9
     assert all({"REGISTER", "UNDO"} <= c.bl_options for c in scene_changing)
 
 

@@ -8,7 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from real2sim.branch_scans import UNLABELLED, BranchScanConfig, axis_labels, cut_branch_scans, main
+from real2sim.branch_scans import (UNLABELLED, BranchScanConfig, axis_labels, cut_branch_scans, iter_axis_labels,
+                                   main)
 from real2sim.build_plan import plan_tree
 from real2sim.io_points import read_points
 from real2sim.polyline import interpolate_at_arc, nearest_on_polyline
@@ -68,12 +69,20 @@ def test_axis_labels_match_brute_force_and_give_each_surface_its_axis():
     labels = axis_labels(np.vstack([points, stray]), plans, 0.05, chunk=500, on_axis=lambda: steps.append(1))
     assert len(steps) == len(plans)
     np.testing.assert_array_equal(labels, _brute_force_labels(np.vstack([points, stray]), plans, 0.05))
+    stepped = list(iter_axis_labels(np.vstack([points, stray]), plans, 0.05))
+    assert len(stepped) == len(plans)
+    np.testing.assert_array_equal(stepped[-1], labels)
     assert np.all(labels[len(points):] == UNLABELLED)
     # Away from the junctions, where two surfaces meet, every point is its own axis's.
     junctions = np.array([plan.points_m[0] for plan in plans.values() if plan.parent_axis_id >= 0])
     clear = np.linalg.norm(points[:, None] - junctions[None], axis=2).min(axis=1) > 0.08
     assert clear.mean() > 0.8
     np.testing.assert_array_equal(labels[:len(points)][clear], owners[clear])
+    # The trunk, alone in the first yield: a branch's points beyond its reach are not labelled yet.
+    assert set(np.unique(stepped[0])) == {list(plans)[0], UNLABELLED}
+    beyond_the_trunk = np.linalg.norm(points[:, :2], axis=1) > TRUNK_RADIUS_M + 0.05
+    assert beyond_the_trunk.mean() > 0.3
+    assert np.all(stepped[0][:len(points)][beyond_the_trunk] == UNLABELLED)
 
 
 def test_each_primary_branch_keeps_its_sub_branches_and_its_junction_patch():
@@ -92,6 +101,7 @@ def test_each_primary_branch_keeps_its_sub_branches_and_its_junction_patch():
         expected = np.isin(labels, list(members)) | (on_trunk & near)
         assert len(world) == expected.sum()
         np.testing.assert_allclose(np.sort(world, axis=0), np.sort(points[expected], axis=0), atol=1e-5)
+        assert np.bincount(branch.axis_ids + 1).tolist() == np.bincount(labels[expected] + 1).tolist()
     # The fork's points go with the east branch, not the west.
     east = next(b for b in branches if b.branch_id == 1)
     fork_tip = np.sum((owners == 3) & (points[:, 1] > 0.2))

@@ -10,7 +10,7 @@ import pytest
 from real2sim.matfile import load_mat
 from real2sim.qsm import find_qsm_files, read_qsm
 from real2sim.qsm_appleqsm import read_appleqsm_mat
-from real2sim.qsm_native import NATIVE_COLUMNS, read_native_csv, write_native_csv
+from real2sim.qsm_native import NATIVE_COLUMNS, native_csv_text, native_csv_trees, read_native_csv, write_native_csv
 from real2sim.qsm_treeqsm import read_rtwig_csv, read_treeqsm_mat, read_treeqsm_txt
 from real2sim.skeleton import Axis, QSMFormatError, SkeletalSpheres
 
@@ -108,6 +108,18 @@ def test_native_round_trip_is_exact(tmp_path):
         assert [a.axis_id for a in read.children(2)] == [4]
         assert read.sphere_count == original.sphere_count == 6 + 5 + 4 + 3 + 3
     assert np.signbit(back[0].trunk.centers_m[0, 1])  # -0.0 survives the text round trip
+
+
+def test_native_text_reads_back_as_the_file_does(tmp_path):
+    # A built tree object keeps its spheres as this text; reading it must give the file's trees, bit for bit.
+    trees = [sample_tree("tree A", 1)]
+    write_native_csv(tmp_path / "tree.csv", trees)
+    from_file, from_text = read_native_csv(tmp_path / "tree.csv")[0], native_csv_trees(native_csv_text(trees), "t")[0]
+    for axis_id, a in from_file.axes.items():
+        assert bits(from_text.axes[axis_id].centers_m) == bits(a.centers_m)
+        assert bits(from_text.axes[axis_id].radii_m) == bits(a.radii_m)
+    with pytest.raises(QSMFormatError, match=r"Tree\.001: row 2: x 'east' is not a number"):
+        native_csv_trees(f"{HEADER}\nt,0,-1,0,0,east,0,0,0.1\n", "Tree.001")
 
 
 def test_native_file_rows_run_base_to_tip(tmp_path):
