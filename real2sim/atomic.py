@@ -8,12 +8,13 @@ paths are on the same filesystem, which a sibling guarantees).
 from __future__ import annotations
 
 import os
+import shutil
 import threading
 from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Iterator
 
-__all__ = ["atomic_write_bytes", "atomic_open", "temp_path_for"]
+__all__ = ["atomic_write_bytes", "atomic_open", "place_file", "temp_path_for"]
 
 
 def temp_path_for(path: str | os.PathLike) -> Path:
@@ -65,3 +66,22 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically (temp sibling + fsync + os.replace)."""
     with atomic_open(path, "wb") as f:
         f.write(data)
+
+
+def place_file(source: str | os.PathLike, target: str | os.PathLike, copy: bool = False) -> None:
+    """Hard-link (or, with copy or across filesystems, copy) source to target atomically, replacing what is there:
+    a file later rewritten at target by an atomic write leaves source as it was."""
+    target = Path(target)
+    if not copy and target.is_file() and os.path.samefile(source, target):
+        return  # linked already (a resumed job): renaming a link over another of the same file would do nothing
+    target.parent.mkdir(parents=True, exist_ok=True)
+    temporary = temp_path_for(target)
+    temporary.unlink(missing_ok=True)
+    if copy:
+        shutil.copyfile(source, temporary)
+    else:
+        try:
+            os.link(source, temporary)
+        except OSError:  # another filesystem, or one without hard links
+            shutil.copyfile(source, temporary)
+    os.replace(temporary, target)

@@ -4,6 +4,8 @@
     python -m real2sim.dataset merge DIR    write manifest.json and <name>.json from trees/*/samples.json, then check
     python -m real2sim.dataset join OUT FIRST OTHER... [--into SPLIT]
                                             one dataset of several (real2sim.dataset_join), then check
+    python -m real2sim.dataset thin OUT SOURCE --voxel-mm V [--splits test ...]
+                                            SOURCE with sparser views (real2sim.dataset_thin), then check
 
 Layout (PCN-compatible, so PoinTr-family loaders read it)::
 
@@ -960,15 +962,29 @@ def _join_arguments(commands) -> None:
     join.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def _thin_arguments(commands) -> None:
+    thin = commands.add_parser("thin", help="copy a dataset with its partial views thinned to one point per voxel, "
+                                            "as a sparser scanner would have sampled them")
+    thin.add_argument("dir", type=Path, metavar="OUT", help="the thinned dataset's folder (new, or a stopped run's)")
+    thin.add_argument("source", type=Path, help="the dataset to thin")
+    thin.add_argument("--voxel-mm", type=float, required=True, help="voxel edge (mm): 7 leaves views about 3.6 mm "
+                                                                    "apart, 20 about 9 (docs/onnx.md)")
+    thin.add_argument("--splits", nargs="+", choices=SPLITS, default=["test"], help="splits to thin (default test)")
+    thin.add_argument("--seed", type=int, default=0)
+    thin.add_argument("--copy", action="store_true", help="copy the other files instead of hard-linking them")
+    thin.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
 def main(argv: list[str] | None = None) -> int:
-    """``check DIR``, ``merge DIR`` or ``join OUT FIRST OTHER...``: print the summary and return 0, else the
-    problems and 1."""
+    """``check DIR``, ``merge DIR``, ``join OUT FIRST OTHER...`` or ``thin OUT SOURCE --voxel-mm V``: print the
+    summary and return 0, else the problems and 1."""
     parser = argparse.ArgumentParser(prog="python -m real2sim.dataset", description=__doc__.split("\n")[0])
     commands = parser.add_subparsers(dest="command", required=True)
     commands.add_parser("check", help="validate a dataset folder").add_argument("dir", type=Path)
     commands.add_parser("merge", help="write manifest.json and the PCN index from trees/*/samples.json, "
                                       "then check").add_argument("dir", type=Path)
     _join_arguments(commands)
+    _thin_arguments(commands)
     args = parser.parse_args(argv)
     try:
         if args.command == "merge":
@@ -980,6 +996,16 @@ def main(argv: list[str] | None = None) -> int:
                                      copy=args.copy, progress=not args.no_progress)
             print(summary_line(manifest))  # join_datasets has checked OUT
             return 0
+        elif args.command == "thin":
+            from .dataset_thin import thin_dataset
+
+            record = thin_dataset(args.dir, args.source, args.voxel_mm / 1000.0, tuple(args.splits), args.seed,
+                                  args.copy, not args.no_progress)
+            spacing, points = record["median_spacing_mm"], record["median_points"]
+            if record["views"]:
+                print(f"thinned {record['views']} views by {args.voxel_mm:g} mm voxels: median point spacing "
+                      f"{spacing['before']:.1f} -> {spacing['after']:.1f} mm, points {points['before']:.0f} -> "
+                      f"{points['after']:.0f}")
     except (DatasetError, OSError, ValueError) as exc:
         print(f"{args.command} failed: {exc}", file=sys.stderr)
         return 1

@@ -28,12 +28,10 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from .atomic import atomic_write_bytes, temp_path_for
+from .atomic import atomic_write_bytes, place_file
 from .dataset import (
     MANIFEST_FILE,
     PLAN_FILE,
@@ -138,21 +136,6 @@ def _plan(sources: list[_Source], trees: list, into: str) -> dict:
             "parameters": {"join": {"into": into, "sources": [_source_record(s) for s in sources]}}}
 
 
-def _place(source_path: Path, target: Path, copy: bool) -> None:
-    """Link (or copy) one file to ``target`` atomically, replacing what is there."""
-    target.parent.mkdir(parents=True, exist_ok=True)
-    temporary = temp_path_for(target)
-    temporary.unlink(missing_ok=True)
-    if copy:
-        shutil.copyfile(source_path, temporary)
-    else:
-        try:
-            os.link(source_path, temporary)
-        except OSError:  # another filesystem, or one without hard links
-            shutil.copyfile(source_path, temporary)
-    os.replace(temporary, target)
-
-
 def _renamed_csv(text: str, old_id: str, new_id: str) -> str:
     """A CSV with a tree_id column, its rows of ``old_id`` renamed to ``new_id``; other cells kept as written."""
     rows = list(csv.reader(io.StringIO(text)))
@@ -175,7 +158,7 @@ def _join_tree_folder(source_folder: Path, target_folder: Path, old_id: str, new
         target = target_folder / path.relative_to(source_folder)
         names_the_tree = path.parent == source_folder and (path.name == TREE_RECORD or path.suffix == ".csv")
         if not names_the_tree or old_id == new_id:
-            _place(path, target, copy)
+            place_file(path, target, copy)
             continue
         if path.name == TREE_RECORD:
             record = json.loads(path.read_bytes())
@@ -193,9 +176,9 @@ def _join_tree(source: _Source, tree: dict, new_id: str, new_split: str, out: Da
     for old_sid in tree["samples"]:
         sid = source.prefix + old_sid
         for path in sorted(src.partial_folder(old_split, old_sid).iterdir()):
-            _place(path, out.partial_folder(new_split, sid) / path.name, copy)
-        _place(src.complete_path(old_split, old_sid), out.complete_path(new_split, sid), copy)
-        _place(src.skeleton_path(old_split, old_sid), out.skeleton_path(new_split, sid), copy)
+            place_file(path, out.partial_folder(new_split, sid) / path.name, copy)
+        place_file(src.complete_path(old_split, old_sid), out.complete_path(new_split, sid), copy)
+        place_file(src.skeleton_path(old_split, old_sid), out.skeleton_path(new_split, sid), copy)
         samples.append(sid)
     _join_tree_folder(src.tree_folder(tree["tree_id"]), out.tree_folder(new_id), tree["tree_id"], new_id, copy)
     record = {k: v for k, v in tree.items() if k not in ("tree_id", "split", "samples")}
