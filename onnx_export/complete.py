@@ -1,7 +1,8 @@
 """Complete branch scans with an exported model and measure their traits, as the Blender extension does.
 
     python -m onnx_export.complete SCANS... --out traits.csv [--trunk TRUNK | --trunk-spheres QSM]
-        [--tree-json TREE_JSON] [--model MODEL] [--completions DIR] [--no-scan-first] [--workers N] [--resume]
+        [--tree-json TREE_JSON] [--model MODEL] [--completions DIR] [--no-scan-first] [--max-scan-spacing-mm MM]
+        [--workers N] [--resume]
 
 For each partial branch scan (metres, z up; the clouds and trunk options of ``python -m
 real2sim.traits``): the model (by default the bundled one) completes it under the
@@ -192,6 +193,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-scan-first", action="store_true",
                         help="read the completion's traits, not the scan's first (the scan's diameter for a "
                              f"branch the completion reads {CompletionReading.scan_diameter_from_mm:g} mm or more)")
+    parser.add_argument("--max-scan-spacing-mm", type=float, default=CompletionReading.max_scan_spacing_mm,
+                        help="no diameter from the completion of a scan whose points lie farther apart (median, mm; "
+                             f"default {CompletionReading.max_scan_spacing_mm:g}: the bundled model reads sparser "
+                             "scans' branches thin; 0: never withheld)")
     parser.add_argument("--threads", type=int, help="onnxruntime threads (default: all cores)")
     parser.add_argument("--workers", type=int, default=1, help="processes measuring traits (default 1)")
     parser.add_argument("--resume", action="store_true",
@@ -201,6 +206,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.workers < 1:
         parser.error("--workers must be at least 1")
+    try:
+        reading = CompletionReading(max_scan_spacing_mm=args.max_scan_spacing_mm)
+    except ValueError as error:
+        parser.error(f"--max-scan-spacing-mm: {error}")
     model = args.model or default_model_path()
     try:
         if not model.is_file():
@@ -214,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError, ModelCompatibilityError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
-    how = _Reading(trunk, origins, TraitOptions(diameter_method=args.diameter_method), CompletionReading(),
+    how = _Reading(trunk, origins, TraitOptions(diameter_method=args.diameter_method), reading,
                    completer.skeleton_radii_from_scan, not args.no_scan_first)
     # spawn, not fork: this process holds onnxruntime's threads.
     pool = ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn")) \

@@ -160,3 +160,11 @@ def test_a_scan_too_sparse_gets_no_diameter_from_its_completion(scene, tmp_path)
     unlimited = read_completed_branch(scan, completions, True, trunk_axis_from_points(read_points(scene / "trunk.ply")),
                                       JUNCTION_M, TraitOptions(), CompletionReading(max_scan_spacing_mm=0.0))
     assert unlimited.diameter_mm is not None
+    # --max-scan-spacing-mm 0 is that reading from the command line; a negative limit is refused by name.
+    assert main([str(tmp_path / "t0_b001.ply"), "--tree-json", str(scene / "tree.json"), "--trunk",
+                 str(scene / "trunk.ply"), "--out", str(out), "--threads", "2", "--no-progress",
+                 "--max-scan-spacing-mm", "0"]) == 0
+    (row,) = _rows(out)
+    assert float(row["diameter_mm"]) == pytest.approx(unlimited.diameter_mm, abs=1e-3)
+    with pytest.raises(SystemExit):
+        main([str(tmp_path / "t0_b001.ply"), "--out", str(out), "--max-scan-spacing-mm", "-1"])
