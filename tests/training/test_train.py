@@ -200,6 +200,17 @@ def test_a_push_epoch_without_the_push_is_refused_by_name():
     assert config_from_dict(document, "good.toml").train.dense_outside_skeleton_from_epoch == 5
 
 
+def test_the_training_loader_thins_as_the_config_says_and_validation_never(branch_dataset):
+    from training.train import make_loaders
+
+    train_set, _, val_loader = make_loaders(branch_dataset, tiny(thin_fraction=1.0, thin_voxel_m=(0.01, 0.01)),
+                                            world=1, rank=0)
+    plain_set, *_ = make_loaders(branch_dataset, tiny(), world=1, rank=0)
+    thinned, plain = train_set[0]["partial"], plain_set[0]["partial"]
+    assert len(torch.unique(thinned, dim=0)) < len(torch.unique(plain, dim=0))
+    assert not val_loader.dataset.augment  # so never thinned
+
+
 def test_no_adversarial_weight_builds_and_trains_no_discriminator(branch_dataset, tmp_path):
     config = tiny("joint-gsv")
     config = replace(config, loss=replace(config.loss, gan=0.0))
