@@ -45,7 +45,7 @@ from typing import Sequence
 import numpy as np
 
 from real2sim.normalization import NORMALIZATION_METHOD, Normalization, normalization_from_partial
-from real2sim.sampling import resample_indices
+from real2sim.sampling import MAX_SCAN_POINTS, padded_scans, resample_indices, scan_subset_indices
 from real2sim.traits import SCAN_FIRST_ANGLE_WEIGHT, BranchTraits, without_diameter
 
 __all__ = [
@@ -65,15 +65,9 @@ INPUT_NAME = "partial"
 # (batch, scan_points, 3) float32, normalised as INPUT_NAME, of a format 3 model whose radii are the scan's
 # circles: the cloud they are fitted to. The scan itself, not its resample to input_points, so that each circle
 # holds several times the points (session 48: the bundled model's trained reach fitted a circle at 66-77 % of
-# the diameter window's centres, against 54-66 % on the resample).
+# the diameter window's centres, against 54-66 % on the resample). At most MAX_SCAN_POINTS of it, padded in a
+# batch with SCAN_PADDING (both real2sim.sampling's, shared with training's circles_on_scan).
 SCAN_INPUT_NAME = "scan"
-# At most this many of a cloud's points are its scan (a random subset of more): the circle fit holds
-# (batch, skeleton_points, scan_points) arrays. At 8192, 4x the resample, a batch of 16 peaked at 0.8 GB and
-# ran 1.3-1.8x the time of the resample alone; at 16384, 1.5 GB and 1.2-2.2x (bench/bench_scan_input.py).
-MAX_SCAN_POINTS = 8192
-# Where a batch's shorter scans are padded to the longest: normalised units, far outside every circle's
-# window (the unit ball's), so a padding point weighs 0 and a cloud reads the same alone or in a batch.
-SCAN_PADDING = 1000.0
 OUTPUT_NAMES = ("coarse", "dense", "skeleton", "skeleton_radii")  # the last two only with the skeleton branch
 # (batch, skeleton_points) int64, after OUTPUT_NAMES, from a model whose radii are the scan's circles (format 2):
 # which reach's circle gave each radius (1 the trained reach, 2... wider ones), 0 where it is the radius head's.
@@ -206,14 +200,6 @@ class CompletionReading:
             raise ValueError(f"skeleton_diameter_window_m must be two distances (m) from 0 up, the first the nearer, "
                              f"got {self.skeleton_diameter_window_m!r}")
         object.__setattr__(self, "skeleton_diameter_window_m", (float(window[0]), float(window[1])))
-
-
-def _padded(scans: list[np.ndarray]) -> np.ndarray:
-    """(S_i, 3) scans -> (len, max S_i, 3), each padded with SCAN_PADDING points (which weigh 0 in every circle)."""
-    batch = np.full((len(scans), max(len(scan) for scan in scans), 3), SCAN_PADDING, dtype=np.float32)
-    for row, scan in enumerate(scans):
-        batch[row, :len(scan)] = scan
-    return batch
 
 
 def _require(condition: bool, path, reason: str) -> None:
@@ -354,8 +340,7 @@ class BranchCompleter:
         """A checked cloud (N, 3) metres -> its scan input, normalised (S, 3) float32: every point, or a random
         MAX_SCAN_POINTS of more (drawn from ``numpy.random.default_rng(seed)``)."""
         a = np.asarray(points_m, dtype=np.float64)
-        if len(a) > MAX_SCAN_POINTS:
-            a = a[np.sort(np.random.default_rng(seed).choice(len(a), size=MAX_SCAN_POINTS, replace=False))]
+        a = a[scan_subset_indices(len(a), np.random.default_rng(seed), MAX_SCAN_POINTS)]
         return normalization.apply(a).astype(np.float32)
 
     def run_normalised(self, partial: np.ndarray, scan: np.ndarray | None = None) -> dict[str, np.ndarray]:
@@ -411,7 +396,7 @@ class BranchCompleter:
             chunk = prepared[start:start + int(batch_size)]
             scans = None
             if self.takes_scan:
-                scans = _padded([self.prepare_scan(cloud, norm, seed)
+                scans = padded_scans([self.prepare_scan(cloud, norm, seed)
                                  for cloud, (_, norm) in zip(clouds[start:start + int(batch_size)], chunk)]) * signs
             outputs = self.run_normalised(np.stack([p for p, _ in chunk]) * signs, scans)
             for row, (_, norm) in enumerate(chunk):

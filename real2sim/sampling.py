@@ -1,8 +1,19 @@
-"""Sampling points: from triangle meshes, and resampling a cloud to a fixed point count (the model input)."""
+"""Sampling points: from triangle meshes, resampling a cloud to the model input's count, thinning, the scan input."""
 
 from __future__ import annotations
 
 import numpy as np
+
+
+# A format 3 model's circles are fitted to the scan itself, not to its resample (onnx_export.runtime), and so is
+# training's with [train] circles_on_scan: at most this many of a cloud's points (a random subset of more). The
+# circle fit holds (batch, skeleton_points, scan_points) arrays; at 8192, 4x the resample, a batch of 16 peaked
+# at 0.8 GB and ran 1.3-1.8x the time of the resample alone; at 16384, 1.5 GB and 1.2-2.2x
+# (bench/bench_scan_input.py).
+MAX_SCAN_POINTS = 8192
+# Where a batch's shorter scans are padded to the longest: normalised units, far outside every circle's window
+# (the unit ball's), so a padding point weighs 0 and a cloud reads the same alone or in a batch.
+SCAN_PADDING = 1000.0
 
 
 def triangle_areas_m2(vertices_m: np.ndarray, triangles: np.ndarray) -> np.ndarray:
@@ -57,3 +68,20 @@ def voxel_thin_indices(points_m: np.ndarray, voxel_m: float, rng: np.random.Gene
     order = rng.permutation(len(points))
     _, first = np.unique(voxel[order], axis=0, return_index=True)
     return np.sort(order[first])
+
+
+def scan_subset_indices(n: int, rng: np.random.Generator, max_points: int = MAX_SCAN_POINTS) -> np.ndarray:
+    """Sorted indices (min(n, max_points),) of a scan's points that its circles are fitted to: all, or a random
+    max_points of more."""
+    if n <= max_points:
+        return np.arange(n)
+    return np.sort(rng.choice(n, size=max_points, replace=False))
+
+
+def padded_scans(scans: list[np.ndarray]) -> np.ndarray:
+    """(S_i, 3) scans -> (len, max S_i, 3) float32, each padded with SCAN_PADDING points (which weigh 0 in every
+    circle)."""
+    batch = np.full((len(scans), max(len(scan) for scan in scans), 3), SCAN_PADDING, dtype=np.float32)
+    for row, scan in enumerate(scans):
+        batch[row, :len(scan)] = scan
+    return batch

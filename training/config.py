@@ -58,6 +58,11 @@ class TrainSettings:
     # The simulated views lie 1.3-1.9 mm apart, and a real TLS tree scan 9 mm (docs/onnx.md, session 51).
     thin_fraction: float = 0.0
     thin_voxel_m: tuple[float, float] = (0.004, 0.02)
+    # With [model] skeleton_scan_circle: the circles are fitted to each view's own points, as the runtime fits a
+    # format 3 model's, not to the resampled input, whose repeats count as points: a sparse view's few points,
+    # repeated, pass the circle's 8-point floor and fit circles through two or three points, where the runtime
+    # finds none and reads the radius head, which such a run never trained there (docs/training.md, session 52).
+    circles_on_scan: bool = False
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.thin_fraction <= 1.0:
@@ -247,6 +252,8 @@ def config_from_dict(document: dict, source: str, variant: str | None = None) ->
     if train.dense_outside_skeleton_from_epoch and not getattr(model, "dense_outside_skeleton", False):
         raise ConfigError(f"{source}: [train] dense_outside_skeleton_from_epoch needs [model] "
                           "dense_outside_skeleton = true")
+    if train.circles_on_scan and not getattr(model, "skeleton_scan_circle", False):
+        raise ConfigError(f"{source}: [train] circles_on_scan needs [model] skeleton_scan_circle = true")
     return TrainingConfig(
         source=source, size=str(document.get("size", Path(source).stem)), variant=chosen, model=model, train=train,
         loss=_section(LossSettings, document.get("loss", {}), "loss", source),

@@ -26,7 +26,8 @@ from torch.utils.data import Dataset
 from real2sim.dataset import MANIFEST_FILE, PLAN_FILE, SPLITS, DatasetError, read_layout
 from real2sim.io_points import read_points
 from real2sim.normalization import normalization_from_partial
-from real2sim.sampling import resample_indices, voxel_thin_indices  # resampling: the ONNX runtime's rule too
+# Resampling and the scan subset: the ONNX runtime's rules too.
+from real2sim.sampling import padded_scans, resample_indices, scan_subset_indices, voxel_thin_indices
 from training.config import TrainSettings
 
 __all__ = ["BranchDataset", "resample_indices", "collate", "INPUT_POINTS", "COMPLETE_POINTS", "SKELETON_POINTS"]
@@ -59,7 +60,10 @@ class BranchDataset(Dataset):
     - ``complete`` (16384, 3); ``skeleton`` (100, 3) sphere centres; ``skeleton_radii`` (100,);
     - ``center`` (3,) metres and ``scale`` () metres: metres = normalised * scale + center
       (radii: * scale), the :class:`~real2sim.normalization.Normalization` of the partial;
-    - ``view`` () int64, the view read; ``sample_id`` str.
+    - ``view`` () int64, the view read; ``sample_id`` str;
+    - with ``with_scan``, ``scan`` (S, 3): the view's own points (at most MAX_SCAN_POINTS of
+      real2sim.sampling, a random subset of more), augmented and normalised as ``partial``: what the
+      runtime fits a format 3 model's circles to (collate pads a batch's with SCAN_PADDING).
 
     View: one of the V views, uniformly at random per (seed, epoch, index). Augmentation
     (``augment``, default: on for the train split only): one mirror shared by partial, complete
@@ -78,7 +82,7 @@ class BranchDataset(Dataset):
     def __init__(self, root, split: str = "train", points: int = INPUT_POINTS, *, seed: int = 0,
                  augment: bool | None = None, mirror_prob: float = 0.5, rotate_about_z: bool = False,
                  views: int | None = None, thin_fraction: float = 0.0,
-                 thin_voxel_m: tuple[float, float] = TrainSettings.thin_voxel_m) -> None:
+                 thin_voxel_m: tuple[float, float] = TrainSettings.thin_voxel_m, with_scan: bool = False) -> None:
         if split not in SPLITS:
             raise ValueError(f"split {split!r} must be one of {', '.join(SPLITS)}")
         if int(points) < 1:
@@ -96,6 +100,7 @@ class BranchDataset(Dataset):
         self.rotate_about_z = bool(rotate_about_z)
         self.thin_fraction = float(thin_fraction)
         self.thin_voxel_m = (float(thin_voxel_m[0]), float(thin_voxel_m[1]))
+        self.with_scan = bool(with_scan)
         self.views = views if views is not None else _views_of(self.root)  # None: count the files per item
         self.sample_ids = self._read_index()
         self.epoch = 0
@@ -123,8 +128,11 @@ class BranchDataset(Dataset):
     def __len__(self) -> int:
         return len(self.sample_ids)
 
+    def _key(self, index: int) -> list[int]:
+        return [self.seed, self.epoch, index]
+
     def _rng(self, index: int) -> np.random.Generator:
-        return np.random.default_rng([self.seed, self.epoch, index])
+        return np.random.default_rng(self._key(index))
 
     def _view_count(self, sid: str) -> int:
         if self.views is not None:
@@ -150,6 +158,9 @@ class BranchDataset(Dataset):
             raise DatasetError(f"{self.layout.partial_path(self.split, sid, view)}: holds no points")
         if self.augment and self.thin_fraction > 0:
             partial = self._thinned(partial, index)
+        scan = None
+        if self.with_scan:
+            scan = partial[scan_subset_indices(len(partial), np.random.default_rng([*self._key(index), _SCAN_STREAM]))]
         partial = partial[resample_indices(len(partial), self.points, rng)]
         complete_path = self.layout.complete_path(self.split, sid)
         complete = read_points(complete_path)
@@ -166,12 +177,14 @@ class BranchDataset(Dataset):
         if self.augment and flips.any():
             sign = np.array([-1.0 if flips[0] else 1.0, -1.0 if flips[1] else 1.0, 1.0])  # never z
             partial, complete, centers = partial * sign, complete * sign, centers * sign
+            scan = None if scan is None else scan * sign
         if self.augment and self.rotate_about_z:
             turn = _about_z(rng.uniform(0.0, 2.0 * np.pi))
             partial, complete, centers = partial @ turn.T, complete @ turn.T, centers @ turn.T
+            scan = None if scan is None else scan @ turn.T
         norm = normalization_from_partial(partial)
         f32 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))  # noqa: E731
-        return {
+        item = {
             "partial": f32(norm.apply(partial)),
             "complete": f32(norm.apply(complete)),
             "skeleton": f32(norm.apply(centers)),
@@ -181,17 +194,21 @@ class BranchDataset(Dataset):
             "view": torch.tensor(view, dtype=torch.int64),
             "sample_id": sid,
         }
+        if scan is not None:
+            item["scan"] = f32(norm.apply(scan))
+        return item
 
 
     def _thinned(self, partial: np.ndarray, index: int) -> np.ndarray:
-        rng = np.random.default_rng([self.seed, self.epoch, index, _THIN_STREAM])
+        rng = np.random.default_rng([*self._key(index), _THIN_STREAM])
         if rng.random() >= self.thin_fraction:
             return partial
         voxel_m = float(np.exp(rng.uniform(*np.log(self.thin_voxel_m))))
         return partial[voxel_thin_indices(partial, voxel_m, rng)]
 
 
-_THIN_STREAM = 1  # the thinning's own draws: the item stream's view, subset and mirror stay as they were
+# The thinning's and the scan subset's own draws: the item stream's view, subset and mirror stay as they were.
+_THIN_STREAM, _SCAN_STREAM = 1, 2
 
 
 def _about_z(angle_rad: float) -> np.ndarray:
@@ -201,11 +218,15 @@ def _about_z(angle_rad: float) -> np.ndarray:
 
 
 def collate(items: list[dict]) -> dict:
-    """Batch items of :class:`BranchDataset`: tensors stacked on a new first axis, ``sample_id`` a list of str."""
+    """Batch items of :class:`BranchDataset`: tensors stacked on a new first axis (``scan`` padded to the longest
+    with SCAN_PADDING points, which weigh 0 in every circle), ``sample_id`` a list of str."""
     if not items:
         raise ValueError("cannot collate an empty batch")
     out = {}
     for key in items[0]:
         values = [item[key] for item in items]
-        out[key] = torch.stack(values) if isinstance(values[0], torch.Tensor) else list(values)
+        if key == "scan":
+            out[key] = torch.from_numpy(padded_scans([v.numpy() for v in values]))
+        else:
+            out[key] = torch.stack(values) if isinstance(values[0], torch.Tensor) else list(values)
     return out

@@ -887,8 +887,8 @@ class BranchCompletionModel(nn.Module):
         push_out_of_tube False skips config.dense_outside_skeleton's push: training steps before
         [train] dense_outside_skeleton_from_epoch, while the radii are still wrong to push onto.
         scan (B, S, 3), normalised as partial (any S): the cloud config.skeleton_scan_circle fits its circles to,
-        where given; None fits them to partial, as training does. The runtime passes the scan at full
-        resolution, whose circles hold several times the resampled partial's points.
+        where given; None fits them to partial, as training does unless [train] circles_on_scan. The runtime
+        passes the scan at full resolution, whose circles hold several times the resampled partial's points.
         """
         c = self.config
         proxy_xyz, proxy_features = self.grouper(partial)

@@ -552,7 +552,7 @@ def _along(points: Tensor, centres: Tensor, directions: Tensor) -> Tensor:
     """(B, N, 3) points, (B, K, 3) centres and directions -> (B, K, N) (point - centre) . direction.
 
     As one matrix product less each centre's own projection: no (B, K, N, 3) offsets are held, which at a
-    whole scan's N are what bound the memory and the time (onnx_export.runtime.MAX_SCAN_POINTS).
+    whole scan's N are what bound the memory and the time (real2sim.sampling.MAX_SCAN_POINTS).
     """
     return directions @ points.transpose(1, 2) - (directions * centres).sum(-1, keepdim=True)
 

@@ -148,7 +148,7 @@ def train_step(run: Run, batch: dict, epoch: int) -> dict[str, float]:
     autocast = (torch.autocast("cuda", dtype=torch.float16) if run.scaler.is_enabled() else nullcontext())
     with autocast:
         # The complete cloud gives the denoising queries their target patches (AdaPoinTr's scheme).
-        outputs = run.model(batch["partial"], batch["complete"],
+        outputs = run.model(batch["partial"], batch["complete"], scan=batch.get("scan"),
                             push_out_of_tube=epoch >= run.config.train.dense_outside_skeleton_from_epoch)
     d_loss = None
     if run.discriminator is not None:
@@ -199,7 +199,7 @@ def validate(run: Run, loader: DataLoader) -> dict[str, float]:
     with torch.no_grad():  # no autograd graph of the forward pass is kept for a backward that never comes
         for batch in loader:
             batch = _to_device(batch, run.device)
-            outputs = run.model(batch["partial"])
+            outputs = run.model(batch["partial"], scan=batch.get("scan"))
             add("cd_l1_x1000", 1000.0 * losses.chamfer_l1_per_sample(outputs["dense"], batch["complete"]))
             scale = batch["scale"][:, None]
             to_metres = lambda points: points_in_metres(points, batch)  # noqa: E731
@@ -332,10 +332,12 @@ def make_loaders(data: Path, config: TrainingConfig, world: int, rank: int):
 
     train_set = BranchDataset(data, "train", config.model.input_points, augment=True, seed=config.train.seed,
                               rotate_about_z=config.train.rotate_about_z, thin_fraction=config.train.thin_fraction,
-                              thin_voxel_m=config.train.thin_voxel_m)
-    val_set = BranchDataset(data, "val", config.model.input_points, augment=False, seed=config.train.seed)
+                              thin_voxel_m=config.train.thin_voxel_m, with_scan=config.train.circles_on_scan)
+    val_set = BranchDataset(data, "val", config.model.input_points, augment=False, seed=config.train.seed,
+                            with_scan=config.train.circles_on_scan)
     if len(val_set) == 0:
-        val_set = BranchDataset(data, "train", config.model.input_points, augment=False, seed=config.train.seed)
+        val_set = BranchDataset(data, "train", config.model.input_points, augment=False, seed=config.train.seed,
+                                with_scan=config.train.circles_on_scan)
     sampler = DistributedSampler(train_set, world, rank, shuffle=True, seed=config.train.seed) if world > 1 else None
     val_sampler = DistributedSampler(val_set, world, rank, shuffle=False) if world > 1 else None
     batch = max(1, config.train.batch_size // world)  # the configured batch is the global one

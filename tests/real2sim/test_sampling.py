@@ -45,3 +45,15 @@ def test_refuses_a_voxel_edge_that_is_not_positive():
     with pytest.raises(ValueError, match="voxel_m"):
         voxel_thin_indices(np.zeros((4, 3)), 0.0, np.random.default_rng(0))
     assert len(voxel_thin_indices(np.zeros((0, 3)), 0.01, np.random.default_rng(0))) == 0
+
+
+def test_the_scan_subset_is_every_point_or_a_sorted_random_subset_and_padding_fills_a_batch():
+    from real2sim.sampling import SCAN_PADDING, padded_scans, scan_subset_indices
+
+    assert scan_subset_indices(5, np.random.default_rng(0), max_points=8).tolist() == [0, 1, 2, 3, 4]
+    picked = scan_subset_indices(100, np.random.default_rng(0), max_points=10)
+    assert len(set(picked.tolist())) == 10 and np.all(np.diff(picked) > 0)
+    assert picked.tolist() == scan_subset_indices(100, np.random.default_rng(0), max_points=10).tolist()
+    batch = padded_scans([np.ones((2, 3)), np.zeros((4, 3))])
+    assert batch.shape == (2, 4, 3) and batch.dtype == np.float32
+    assert np.all(batch[0, :2] == 1) and np.all(batch[0, 2:] == SCAN_PADDING) and np.all(batch[1] == 0)

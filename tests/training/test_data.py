@@ -276,3 +276,33 @@ def test_thinning_a_share_of_items_leaves_the_others_as_they_were(dataset_root):
     assert torch.equal(never[0]["partial"], BranchDataset(dataset_root, "val")[0]["partial"])
     with pytest.raises(ValueError, match="thin_voxel_m"):
         BranchDataset(dataset_root, "train", thin_fraction=0.5, thin_voxel_m=(0.01, 0.004))
+
+
+def test_with_scan_an_item_carries_its_views_own_points_augmented_and_normalised_as_the_partial(dataset_root):
+    from real2sim.sampling import SCAN_PADDING
+
+    layout = read_layout(dataset_root)
+    plain = BranchDataset(dataset_root, "train", augment=True, rotate_about_z=True)
+    scanned = BranchDataset(dataset_root, "train", augment=True, rotate_about_z=True, with_scan=True)
+    for epoch in range(4):
+        plain.set_epoch(epoch)
+        scanned.set_epoch(epoch)
+        for i in range(len(scanned)):
+            item, reference = scanned[i], plain[i]
+            assert "scan" not in reference
+            for key in ("partial", "complete", "skeleton", "center", "scale"):  # the scan changes no other draw
+                assert torch.equal(item[key], reference[key]), key
+            view = read_points(layout.partial_path("train", item["sample_id"], int(item["view"])))
+            scan, partial = item["scan"].double(), item["partial"].double()
+            assert scan.shape == (len(view), 3)  # every point of the view (fewer than MAX_SCAN_POINTS)
+            # The same mirror, turn and normalisation: every input point is a scan point, once each.
+            assert torch.cdist(partial, scan).min(dim=1).values.max() < 1e-5
+            assert len(torch.unique(scan, dim=0)) == len(view)
+    thinned = BranchDataset(dataset_root, "train", augment=True, with_scan=True, thin_fraction=1.0,
+                            thin_voxel_m=(0.006, 0.006))[0]
+    assert len(thinned["scan"]) == len(torch.unique(thinned["partial"], dim=0))  # the thinned view, not the source
+    batch = collate([scanned[0], scanned[1]])
+    lengths = [len(scanned[0]["scan"]), len(scanned[1]["scan"])]
+    assert batch["scan"].shape == (2, max(lengths), 3)
+    short = int(np.argmin(lengths))
+    assert torch.all(batch["scan"][short, min(lengths):] == SCAN_PADDING)  # weighs 0 in every circle

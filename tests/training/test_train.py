@@ -211,6 +211,28 @@ def test_the_training_loader_thins_as_the_config_says_and_validation_never(branc
     assert not val_loader.dataset.augment  # so never thinned
 
 
+def test_circles_on_the_scan_need_the_circles_and_reach_the_model_in_training_and_validation(branch_dataset,
+                                                                                            monkeypatch, tmp_path):
+    from training.config import ConfigError, config_from_dict
+    from training.model import BranchCompletionModel
+
+    with pytest.raises(ConfigError, match=r"bad.toml: \[train\] circles_on_scan needs \[model\] skeleton_scan_circle"):
+        config_from_dict({"train": {"circles_on_scan": True}}, "bad.toml")
+    config = tiny()
+    config = replace(config, model=replace(config.model, skeleton_radius_head=True, skeleton_scan_circle=True),
+                     train=replace(config.train, circles_on_scan=True))
+    seen = []
+    forward = BranchCompletionModel.forward
+
+    def spy(self, partial, *args, scan=None, **kwargs):
+        seen.append(None if scan is None else tuple(scan.shape))
+        return forward(self, partial, *args, scan=scan, **kwargs)
+
+    monkeypatch.setattr(BranchCompletionModel, "forward", spy)
+    train(config, branch_dataset, tmp_path / "run", stage=2, epochs=1, progress=False)
+    assert seen and all(shape is not None and shape[1] != config.model.input_points for shape in seen)
+
+
 def test_no_adversarial_weight_builds_and_trains_no_discriminator(branch_dataset, tmp_path):
     config = tiny("joint-gsv")
     config = replace(config, loss=replace(config.loss, gan=0.0))
