@@ -194,17 +194,23 @@ def compare(readings: list[Readings], branches: list[TestBranch],
              for t in COMPARED_TRAITS}
     trees = np.array([b.tree_id for b in branches])
     masks = {t: paired_mask(readings, truth[t], t) for t in COMPARED_TRAITS}
+    # Where the scan measures none of the views (a scan too sparse for it), the models still compare.
+    without_scan = [t for t in COMPARED_TRAITS if not masks[t].any() and len(readings) > 1
+                    and not np.isfinite(getattr(readings[0], t)).any()]
+    for t in without_scan:
+        masks[t] = paired_mask(readings[1:], truth[t], t)
     size_class = diameter_class(truth["diameter_mm"], settings.size_edges_mm)[:, None]  # (B, 1), against (B, V)
     labels = class_labels(settings.size_edges_mm)
     rows = []
     for r in readings:
         row = {"name": r.name, "cd_l1_x1000": float(np.nanmean(r.cd_l1_x1000))}
+        measured = {t: masks[t] & np.isfinite(getattr(r, t)) for t in COMPARED_TRAITS}  # the scan's: none there
         for t in COMPARED_TRAITS:
-            row[t] = _summary(r, truth[t], t, masks[t])
-        row["agreement"] = {t: asdict(agreement(getattr(r, t)[masks[t]], _true(truth[t], masks[t])))
+            row[t] = _summary(r, truth[t], t, measured[t])
+        row["agreement"] = {t: asdict(agreement(getattr(r, t)[measured[t]], _true(truth[t], measured[t])))
                             for t in COMPARED_TRAITS}
         row["diameter_by_size"] = {label: _summary(r, truth["diameter_mm"], "diameter_mm",
-                                                   masks["diameter_mm"] & (size_class == k))
+                                                   measured["diameter_mm"] & (size_class == k))
                                    for k, label in enumerate(labels)}
         rows.append(row)
     pairs = [(r, readings[0]) for r in readings[1:]] + [(r, readings[1]) for r in readings[2:]]
@@ -216,15 +222,16 @@ def compare(readings: list[Readings], branches: list[TestBranch],
             entry[t] = (asdict(tree_bootstrap_difference(
                 np.abs(_errors(a, truth[t], t, mask)), np.abs(_errors(b, truth[t], t, mask)),
                 np.broadcast_to(trees[:, None], mask.shape)[mask], settings.resamples, settings.seed))
-                if mask.any() else None)
+                if mask.any() and not (t in without_scan and b is readings[0]) else None)
         differences.append(entry)
-    return {"paired": {t: int(m.sum()) for t, m in masks.items()}, "rows": rows, "differences": differences}
+    return {"paired": {t: int(m.sum()) for t, m in masks.items()}, "without_scan": without_scan, "rows": rows,
+            "differences": differences}
 
 
 def _cell(summary: dict, scale: float | None = None) -> str:
     if not summary["cases"]:
         return "-"
-    ratio = f" ({summary['mae'] / scale:.2f}x)" if scale else ""
+    ratio = f" ({summary['mae'] / scale:.2f}x)" if scale and np.isfinite(scale) else ""  # no scan reading: none
     return f"{summary['mae']:.2f}{ratio}, {summary['bias']:+.2f}"
 
 
@@ -248,7 +255,9 @@ def comparison_markdown(result: dict, title: str) -> str:
              f"Paired on {result['paired']['diameter_mm']} views for diameter, {result['paired']['crotch_angle_deg']} "
              "for crotch angle. Cells: MAE (x the scan's), mean signed error; by size: MAE, bias (cases); "
              "slope, r: the least-squares slope of the reading on the true diameter (1: it follows the truth "
-             "millimetre for millimetre), and their correlation.", "",
+             "millimetre for millimetre), and their correlation."
+             + "".join(f" The scan measures no {t.rsplit('_', 1)[0].replace('_', ' ')} of these views: the models are paired among "
+                       "themselves." for t in result.get("without_scan", ())), "",
              "| reading | diameter (mm) | " + " | ".join(f"diameter, true {c}" for c in labels)
              + " | diameter slope, r | crotch angle (deg) | CD-l1 x 1000 |",
              "|---" * (len(labels) + 5) + "|"]

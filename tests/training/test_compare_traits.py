@@ -206,3 +206,24 @@ def test_bad_arguments_are_refused_with_the_file_and_the_problem(report, tmp_pat
     not_a_model.write_bytes(b"not onnx")
     assert main(["--data", data, "--models", str(not_a_model), "--views", "1", "--out", str(tmp_path / "out")]) == 1
     assert str(not_a_model) in capsys.readouterr().err
+
+
+def test_where_the_scan_measures_no_view_the_models_are_paired_among_themselves():
+    branches = [_branch("t1", 0, 10.0, 50.0), _branch("t2", 0, 30.0, 60.0)]
+    nan = np.nan
+    scan = Readings("scan", np.full((2, 2), nan), np.array([[52.0, nan], [61.0, 63.0]]), np.ones((2, 2)))
+    a = Readings("a", np.array([[11.0, 12.0], [27.0, nan]]), np.array([[50.0, 51.0], [60.0, 60.0]]), np.zeros((2, 2)))
+    b = Readings("b", np.array([[10.0, 9.0], [29.0, 28.0]]), np.array([[55.0, 50.0], [64.0, 60.0]]), np.zeros((2, 2)))
+    result = compare([scan, a, b], branches)
+    assert result["without_scan"] == ["diameter_mm"]
+    assert result["paired"] == {"diameter_mm": 3, "crotch_angle_deg": 3}  # the angle still pairs with the scan
+    scan_row, a_row, b_row = result["rows"]
+    assert scan_row["diameter_mm"]["cases"] == 0
+    assert a_row["diameter_mm"]["mae"] == pytest.approx((1 + 2 + 3) / 3)
+    assert b_row["diameter_mm"]["mae"] == pytest.approx((0 + 1 + 1) / 3)
+    against_scan, _, b_against_a = result["differences"]
+    assert against_scan["diameter_mm"] is None and against_scan["crotch_angle_deg"] is not None
+    assert b_against_a["diameter_mm"]["mean"] == pytest.approx(2 / 3 - 2)
+    markdown = comparison_markdown(result, "t")
+    assert "The scan measures no diameter of these views: the models are paired among themselves." in markdown
+    assert "| a | 2.00, +0.00 |" in markdown and "nan" not in markdown
