@@ -397,7 +397,7 @@ class BranchCompleter:
             scans = None
             if self.takes_scan:
                 scans = padded_scans([self.prepare_scan(cloud, norm, seed)
-                                 for cloud, (_, norm) in zip(clouds[start:start + int(batch_size)], chunk)]) * signs
+                                      for cloud, (_, norm) in zip(clouds[start:start + int(batch_size)], chunk)]) * signs
             outputs = self.run_normalised(np.stack([p for p, _ in chunk]) * signs, scans)
             for row, (_, norm) in enumerate(chunk):
                 back = lambda name: norm.invert(outputs[name][row].astype(np.float64) * signs)  # noqa: E731

@@ -256,8 +256,8 @@ def comparison_markdown(result: dict, title: str) -> str:
              "for crotch angle. Cells: MAE (x the scan's), mean signed error; by size: MAE, bias (cases); "
              "slope, r: the least-squares slope of the reading on the true diameter (1: it follows the truth "
              "millimetre for millimetre), and their correlation."
-             + "".join(f" The scan measures no {t.rsplit('_', 1)[0].replace('_', ' ')} of these views: the models are paired among "
-                       "themselves." for t in result.get("without_scan", ())), "",
+             + "".join(f" The scan measures no {t.rsplit('_', 1)[0].replace('_', ' ')} of these views: the models "
+                       "are paired among themselves." for t in result.get("without_scan", ())), "",
              "| reading | diameter (mm) | " + " | ".join(f"diameter, true {c}" for c in labels)
              + " | diameter slope, r | crotch angle (deg) | CD-l1 x 1000 |",
              "|---" * (len(labels) + 5) + "|"]

@@ -55,7 +55,8 @@ class TrainSettings:
     fscore_threshold_m: float = 0.01  # in normalised units for validation; evaluate reports metres
     # The share of training items whose partial view is first thinned to one random point per voxel, of an
     # edge drawn log-uniformly from thin_voxel_m (metres): a sparser scanner, or the same one farther away.
-    # The simulated views lie 1.3-1.9 mm apart, and a real TLS tree scan 9 mm (docs/onnx.md, session 51).
+    # The simulated views lie 1.3-1.9 mm apart, and a real TLS tree scan 9 mm (docs/onnx.md, session 51). Fine-tunes
+    # of the bundled model with half the views thinned read sparse scans no better (docs/training.md, session 52).
     thin_fraction: float = 0.0
     thin_voxel_m: tuple[float, float] = (0.004, 0.02)
     # With [model] skeleton_scan_circle: the circles are fitted to each view's own points, as the runtime fits a

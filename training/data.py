@@ -198,7 +198,6 @@ class BranchDataset(Dataset):
             item["scan"] = f32(norm.apply(scan))
         return item
 
-
     def _thinned(self, partial: np.ndarray, index: int) -> np.ndarray:
         rng = np.random.default_rng([*self._key(index), _THIN_STREAM])
         if rng.random() >= self.thin_fraction:
