@@ -173,7 +173,7 @@ class TrainingConfig:
     def to_dict(self) -> dict:
         """Plain types only, for checkpoints (weights_only loading) and ONNX metadata."""
         return {"source": self.source, "size": self.size, "variant": self.variant, "model": _plain(asdict(self.model)),
-                "train": asdict(self.train), "loss": asdict(self.loss)}
+                "train": _plain(asdict(self.train)), "loss": _plain(asdict(self.loss))}
 
 
 def _plain(value):

@@ -113,3 +113,14 @@ def test_the_built_in_names_are_the_shipped_files_and_the_cli_help_lists_them(ca
     with pytest.raises(SystemExit):
         main(["--help"])
     assert "paper, small, small_circle, small_push, tiny" in " ".join(capsys.readouterr().out.split())
+
+
+def test_a_configs_record_is_plain_types_that_read_back_the_same_through_json():
+    import json
+
+    from training.config import config_from_checkpoint
+
+    config = load_config("small_circle")
+    record = config.to_dict()
+    assert json.loads(json.dumps(record)) == record  # no tuples: the ONNX metadata's copy compares equal
+    assert config_from_checkpoint(record) == config
