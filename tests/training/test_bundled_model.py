@@ -36,7 +36,10 @@ def test_the_bundled_model_is_small_circle_at_its_last_epoch(bundled):
     assert shipped["model"] == {**recipe["model"], **settings} and shipped["loss"] == recipe["loss"]
     # Its own seed; and it trained an epoch at a time (--epochs) from a config whose last epoch was 20.
     same = {name for name in recipe["train"] if name not in ("seed", "epochs")}
-    assert {name: shipped["train"][name] for name in same} == {name: recipe["train"][name] for name in same}
+    # Settings added since (session 52's thinning and circles on the scan) are off in the recipe, as it trained.
+    trained = {**{name: recipe["train"][name] for name in same if name not in shipped["train"]}, **shipped["train"]}
+    assert {name: trained[name] for name in same} == {name: recipe["train"][name] for name in same}
+    assert recipe["train"]["thin_fraction"] == 0.0 and recipe["train"]["circles_on_scan"] is False
     assert bundled.skeleton_radii_from_scan  # so the report and Blender read its diameters from its skeleton
     assert bundled.takes_scan and bundled.format_version == 3  # its circles are fitted to the whole scan
 
