@@ -11,7 +11,7 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
-from headless.point_cloud_objects import point_cloud_object, points_world
+from headless.point_cloud_objects import point_cloud_object, points_world, transformed
 from headless.scan_stations import tag_scan_cloud
 from real2sim.branch_scans import BranchScan
 from real2sim.dataset import sample_id
@@ -21,8 +21,7 @@ from real2sim.skeleton import SkeletalSpheres
 
 def scan_in_spheres_frame(scans: list[bpy.types.Object], spheres_to_world: np.ndarray) -> np.ndarray:
     """The points (N, 3) of scan objects, together, in a tree object's spheres frame (metres)."""
-    world = np.concatenate([points_world(obj) for obj in scans])
-    return (world - spheres_to_world[:3, 3]) @ np.linalg.inv(spheres_to_world[:3, :3]).T
+    return transformed(np.linalg.inv(spheres_to_world), np.concatenate([points_world(obj) for obj in scans]))
 
 
 def cut_scan_objects(tree_object: bpy.types.Object, spheres: SkeletalSpheres, spheres_to_world: np.ndarray,
@@ -31,7 +30,7 @@ def cut_scan_objects(tree_object: bpy.types.Object, spheres: SkeletalSpheres, sp
                      ) -> tuple[list[bpy.types.Object], list[str]]:
     """The trunk's cloud and each branch's of at least min_points (world frame, labelled), and a line per skipped
     branch; points_m and labels are the scan in the spheres frame and its axis labels."""
-    to_world = lambda p: np.asarray(p, np.float64) @ spheres_to_world[:3, :3].T + spheres_to_world[:3, 3]  # noqa: E731
+    to_world = lambda p: transformed(spheres_to_world, p)  # noqa: E731
     trunk_id = spheres.trunk.axis_id
     on_trunk = labels == trunk_id
     pieces = [(f"{spheres.tree_id}_trunk_scan", trunk_id, points_m[on_trunk], labels[on_trunk], None)]

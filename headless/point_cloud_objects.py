@@ -118,6 +118,13 @@ def show_as_points(obj: bpy.types.Object, point_radius_m: float = DEFAULT_POINT_
     modifier[group.interface.items_tree[RADIUS_SOCKET].identifier] = float(point_radius_m)
 
 
+def transformed(matrix: np.ndarray, points_m: np.ndarray) -> np.ndarray:
+    """Points (N, 3), or one (3,), moved by a (4, 4) affine matrix (an object's matrix_world, or its inverse); float64,
+    the input's shape."""
+    matrix, points = np.asarray(matrix, dtype=np.float64), np.asarray(points_m, dtype=np.float64)
+    return (points.reshape(-1, 3) @ matrix[:3, :3].T + matrix[:3, 3]).reshape(points.shape)
+
+
 def points_world(obj: bpy.types.Object) -> np.ndarray:
     """The world positions (N, 3) float64 metres of a mesh object's vertices."""
     return point_vectors_world(obj, "position")
@@ -133,8 +140,7 @@ def write_point_vectors(obj: bpy.types.Object, name: str, points_m: np.ndarray) 
     if len(points) != len(mesh.vertices):
         raise ValueError(f"{len(points)} points for the {len(mesh.vertices)} of {obj.name}")
     # matrix_basis, not matrix_world: a just-made object's world matrix is updated only later
-    inverse = np.linalg.inv(np.array(obj.matrix_basis, dtype=np.float64))
-    local = points @ inverse[:3, :3].T + inverse[:3, 3]
+    local = transformed(np.linalg.inv(np.array(obj.matrix_basis, dtype=np.float64)), points)
     attribute = mesh.attributes.get(name) or mesh.attributes.new(name, "FLOAT_VECTOR", "POINT")
     attribute.data.foreach_set("vector", local.astype(np.float32).ravel())
 
@@ -149,8 +155,7 @@ def point_vectors_world(obj: bpy.types.Object, name: str) -> np.ndarray | None:
         return None
     local = np.empty(len(attribute.data) * 3, dtype=np.float32)
     attribute.data.foreach_get("vector", local)
-    matrix = np.array(obj.matrix_world, dtype=np.float64)
-    return local.reshape(-1, 3).astype(np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
+    return transformed(np.array(obj.matrix_world), local.reshape(-1, 3))
 
 
 def point_attribute(obj: bpy.types.Object, name: str) -> np.ndarray | None:
@@ -212,8 +217,7 @@ def write_skeleton_set(obj: bpy.types.Object, name: str, centres_m: np.ndarray, 
     if len(radii) != len(centres):
         raise ValueError(f"{len(centres)} centres but {len(radii)} radii for {obj.name}")
     # matrix_basis, not matrix_world: a just-made object's world matrix is updated only later
-    inverse = np.linalg.inv(np.array(obj.matrix_basis, dtype=np.float64))
-    local = centres @ inverse[:3, :3].T + inverse[:3, 3]
+    local = transformed(np.linalg.inv(np.array(obj.matrix_basis, dtype=np.float64)), centres)
     obj[name] = np.column_stack([local, radii]).ravel().tolist()
     if radius_reach is not None:
         obj[name + RADIUS_REACH_SUFFIX] = _reach_property(radius_reach, len(centres), obj.name)
@@ -238,8 +242,7 @@ def skeleton_set_world(obj: bpy.types.Object, name: str) -> tuple[np.ndarray, np
     if name not in obj:
         return None
     values = np.asarray(obj[name], dtype=np.float64).reshape(-1, 4)
-    matrix = np.array(obj.matrix_world, dtype=np.float64)
-    return (values[:, :3] @ matrix[:3, :3].T + matrix[:3, 3], values[:, 3].copy(),
+    return (transformed(np.array(obj.matrix_world), values[:, :3]), values[:, 3].copy(),
             _reach_of(obj, name + RADIUS_REACH_SUFFIX))
 
 
@@ -255,6 +258,4 @@ def curve_points_world(obj: bpy.types.Object) -> tuple[np.ndarray, np.ndarray]:
     points.foreach_get("co", co)
     radii = np.empty(len(points), dtype=np.float32)
     points.foreach_get("radius", radii)
-    matrix = np.array(obj.matrix_world, dtype=np.float64)
-    local = co.reshape(-1, 4)[:, :3].astype(np.float64)
-    return local @ matrix[:3, :3].T + matrix[:3, 3], radii.astype(np.float64)
+    return transformed(np.array(obj.matrix_world), co.reshape(-1, 4)[:, :3]), radii.astype(np.float64)

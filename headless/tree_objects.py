@@ -15,7 +15,7 @@ import bpy
 import numpy as np
 
 from headless.build_tree import BRANCH_ID_ATTRIBUTE, BuiltTree, build_tree
-from headless.point_cloud_objects import color_material, write_colors
+from headless.point_cloud_objects import color_material, transformed, write_colors
 from real2sim.build_plan import AxisPlan
 from real2sim.config import BuildConfig
 from real2sim.display_colors import branch_colors
@@ -77,8 +77,7 @@ def is_tree(obj: bpy.types.Object | None) -> bool:
 def tree_structure(obj: bpy.types.Object) -> dict:
     """A tree object's record in world metres: junctions {branch: (3,)}, trunk centres (T, 3) and radii (T,)."""
     record = json.loads(obj[TREE_RECORD])
-    matrix = np.array(obj.matrix_world, dtype=np.float64)
-    to_world = lambda p: np.asarray(p, dtype=np.float64) @ matrix[:3, :3].T + matrix[:3, 3]  # noqa: E731
+    to_world = lambda p: transformed(np.array(obj.matrix_world), p)  # noqa: E731
     return {
         "tree_id": record["tree_id"],
         "trunk_id": int(record["trunk_id"]),
@@ -127,6 +126,5 @@ def mesh_world_triangles(obj: bpy.types.Object) -> tuple[np.ndarray, np.ndarray]
     polygon = np.empty(len(mesh.loop_triangles), dtype=np.int32)
     mesh.loop_triangles.foreach_get("polygon_index", polygon)
     triangles = triangles.reshape(-1, 3)[np.argsort(polygon, kind="stable")]  # face i is triangle i
-    matrix = np.array(obj.matrix_world, dtype=np.float64)
-    vertices = co.reshape(-1, 3).astype(np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
+    vertices = transformed(np.array(obj.matrix_world), co.reshape(-1, 3))
     return vertices, triangles.astype(np.int64)
