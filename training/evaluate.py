@@ -14,7 +14,9 @@ and a signed mean in mm, and each skeleton centre's distance from the true axis 
 (skeleton_axis_offset_mm), with the share of the true axis that a skeleton centre lies within
 FSCORE_THRESHOLD_M of (skeleton_axis_recall). All are also reported over the first JUNCTION_REACH_M
 of the true axis from the junction only (junction_ in their names; null where nothing lies there):
-the stretch the diameter is read from.
+the stretch the diameter is read from. A model whose skeleton radii are the scan's circles
+([model] skeleton_scan_circle) has them fitted to each view's own points, as the runtime fits them,
+not to its 2048-point resample (whose repeats let a sparse view's few points pass the circles' floor).
 """
 
 from __future__ import annotations
@@ -45,7 +47,9 @@ def evaluate(checkpoint: Path, data: Path, split: str, batch_size: int = 8) -> d
     model = BranchCompletionModel(config.model)
     load_weights(model, state["model"], str(checkpoint))
     model.eval()
-    dataset = BranchDataset(data, split, config.model.input_points, augment=False, seed=config.train.seed)
+    circles_on_scan = config.model.skeleton_scan_circle
+    dataset = BranchDataset(data, split, config.model.input_points, augment=False, seed=config.train.seed,
+                            with_scan=circles_on_scan)
     records = []
     for view in range(dataset.views):
         dataset.fixed_view = view
@@ -53,7 +57,8 @@ def evaluate(checkpoint: Path, data: Path, split: str, batch_size: int = 8) -> d
             batch = collate([dataset[i] for i in range(start, min(start + batch_size, len(dataset)))])
             records += _batch_records(model, batch, view, config.uses_skeleton)
     return {"checkpoint": str(checkpoint), "split": split, "samples": len(dataset), "views": dataset.views,
-            "fscore_threshold_m": FSCORE_THRESHOLD_M, "surface_reach_radii": SURFACE_REACH_RADII,
+            "circles_on_scan": circles_on_scan, "fscore_threshold_m": FSCORE_THRESHOLD_M,
+            "surface_reach_radii": SURFACE_REACH_RADII,
             "summary": _means(records), "records": records}
 
 
@@ -63,7 +68,7 @@ def points_in_metres(points: torch.Tensor, batch: dict) -> torch.Tensor:
 
 
 def _batch_records(model, batch: dict, view: int, with_skeleton: bool) -> list[dict]:
-    outputs = model(batch["partial"])
+    outputs = model(batch["partial"], scan=batch.get("scan"))
     to_metres = lambda points: points_in_metres(points, batch)  # noqa: E731
     dense, complete = to_metres(outputs["dense"]), to_metres(batch["complete"])
     true_skeleton, true_radii = to_metres(batch["skeleton"]), batch["skeleton_radii"] * batch["scale"][:, None]

@@ -428,6 +428,34 @@ def test_evaluate_reports_metres_for_every_sample_and_view(branch_dataset, tmp_p
     assert 1 < summary["cd_l1_x1000"] < 500 and 0 <= summary["fscore"] <= 1
 
 
+def test_evaluate_fits_a_scan_circle_models_circles_to_each_views_own_points(branch_dataset, monkeypatch, tmp_path):
+    """As the runtime does, not to the resample: the 1,500 points of each fixture view, normalised as the partial."""
+    from training.evaluate import evaluate
+    from training.model import BranchCompletionModel
+
+    circles = tiny()
+    circles = replace(circles, model=replace(circles.model, skeleton_radius_head=True, skeleton_scan_circle=True))
+    seen = []
+    forward = BranchCompletionModel.forward
+
+    def spy(self, partial, *args, scan=None, **kwargs):
+        seen.append((partial, scan))
+        return forward(self, partial, *args, scan=scan, **kwargs)
+
+    for config, name in ((circles, "circles"), (tiny(), "plain")):
+        train(config, branch_dataset, tmp_path / name, stage=2, epochs=1, progress=False)
+    monkeypatch.setattr(BranchCompletionModel, "forward", spy)
+    assert evaluate(tmp_path / "circles" / "best.pt", branch_dataset, "train")["circles_on_scan"]
+    assert len(seen) == 2  # one batch per view
+    for partial, scan in seen:
+        assert scan.shape == (2, 1500, 3) and partial.shape[1] == circles.model.input_points
+        for one_partial, one_scan in zip(partial, scan):  # the resample's points are the scan's
+            assert (one_partial[:, None] - one_scan[None]).abs().sum(-1).min(dim=1).values.max() < 1e-6
+    seen.clear()
+    assert not evaluate(tmp_path / "plain" / "best.pt", branch_dataset, "train")["circles_on_scan"]
+    assert seen and all(scan is None for _, scan in seen)
+
+
 def test_evaluate_surface_offset_is_millimetres_off_the_true_surface(branch_dataset):
     """A completion that is the true tube shrunk 20 % toward its axis reads 0.2 x its radius thin, in mm."""
     from training.evaluate import _batch_records
@@ -442,7 +470,7 @@ def test_evaluate_surface_offset_is_millimetres_off_the_true_surface(branch_data
         return foot + fraction * (points - foot)
 
     def model_returning(fraction):
-        return lambda partial: {"dense": toward_axis(batch["complete"], fraction)}
+        return lambda partial, scan=None: {"dense": toward_axis(batch["complete"], fraction)}
 
     exact = _batch_records(model_returning(1.0), batch, 0, with_skeleton=False)
     shrunk = _batch_records(model_returning(0.8), batch, 0, with_skeleton=False)
@@ -476,7 +504,7 @@ def test_evaluate_reads_the_junction_surface_over_the_first_reach_of_the_true_ax
     assert past_reach.any(1).all() and not past_reach.all(1).any()
     foot = start + ((batch["complete"] - start) * axis).sum(-1, keepdim=True) * axis
     shrunk_past_reach = torch.where(past_reach, foot + 0.8 * (batch["complete"] - foot), batch["complete"])
-    records = _batch_records(lambda partial: {"dense": shrunk_past_reach}, batch, 0, with_skeleton=False)
+    records = _batch_records(lambda partial, scan=None: {"dense": shrunk_past_reach}, batch, 0, with_skeleton=False)
     for record in records:
         assert abs(record["surface_junction_offset_mm"]) < 0.05 and abs(record["surface_junction_bias_mm"]) < 0.05
         assert record["surface_bias_mm"] < -0.3  # past the reach the branch reads thin
@@ -487,9 +515,10 @@ def test_evaluate_reads_radii_half_again_too_thick_as_half_the_true_radius_in_mm
 
     dataset = BranchDataset(branch_dataset, "train", 2048, augment=False, seed=0)
     batch = collate([dataset[0], dataset[1]])
-    thick = lambda partial: {"dense": batch["complete"], "skeleton": batch["skeleton"],  # noqa: E731
+    thick = lambda partial, scan=None: {"dense": batch["complete"], "skeleton": batch["skeleton"],  # noqa: E731
                              "skeleton_radii": 1.5 * batch["skeleton_radii"]}
-    thin = lambda partial: {**thick(partial), "skeleton_radii": 0.5 * batch["skeleton_radii"]}  # noqa: E731
+    thin = lambda partial, scan=None: {**thick(partial, scan),  # noqa: E731
+                                       "skeleton_radii": 0.5 * batch["skeleton_radii"]}
     true_radius_mm = 1000 * (batch["skeleton_radii"] * batch["scale"][:, None]).mean(dim=1)
     for i, (a, b) in enumerate(zip(_batch_records(thick, batch, 0, True), _batch_records(thin, batch, 0, True))):
         assert a["skeleton_radius_mae_mm"] == pytest.approx(0.5 * float(true_radius_mm[i]), rel=1e-4)
@@ -517,7 +546,7 @@ def test_evaluate_reads_a_skeleton_moved_off_the_axis_as_that_distance_in_mm(bra
     past_end = batch["skeleton"] + (end - start) * 2.0  # beyond the true axis, so counted nowhere
 
     def skeleton(centres):
-        return lambda partial: {"dense": batch["complete"], "skeleton": centres,
+        return lambda partial, scan=None: {"dense": batch["complete"], "skeleton": centres,
                                 "skeleton_radii": batch["skeleton_radii"]}
 
     layouts = {"true": batch["skeleton"], "moved": batch["skeleton"] + five_mm,
@@ -543,7 +572,7 @@ def test_evaluate_reads_a_skeleton_bunched_on_half_the_axis_as_missing_the_rest(
     batch = collate([dataset[0], dataset[1]])
     first_half = batch["skeleton"][:, :50]
     centres = torch.cat([first_half, first_half], dim=1)
-    bunched = lambda partial: {"dense": batch["complete"], "skeleton": centres,  # noqa: E731
+    bunched = lambda partial, scan=None: {"dense": batch["complete"], "skeleton": centres,  # noqa: E731
                                "skeleton_radii": batch["skeleton_radii"]}
     true_m = (batch["skeleton"] * batch["scale"][:, None, None]).double().numpy()
     for i, record in enumerate(_batch_records(bunched, batch, 0, True)):
@@ -563,9 +592,9 @@ def test_evaluate_reads_the_junction_radii_over_the_first_reach_of_the_true_axis
     arc_m = np.concatenate([np.zeros((2, 1)), np.cumsum(np.linalg.norm(np.diff(centres_m, axis=1), axis=-1), 1)], 1)
     near = torch.from_numpy(arc_m <= JUNCTION_REACH_M)
     assert near.any(1).all() and not near.all(1).any()  # the fixture's axes run past the reach
-    far_thick = lambda partial: {"dense": batch["complete"], "skeleton": batch["skeleton"],  # noqa: E731
+    far_thick = lambda partial, scan=None: {"dense": batch["complete"], "skeleton": batch["skeleton"],  # noqa: E731
                                  "skeleton_radii": torch.where(near, 1.0, 1.5) * batch["skeleton_radii"]}
-    near_thin = lambda partial: {**far_thick(partial),  # noqa: E731
+    near_thin = lambda partial, scan=None: {**far_thick(partial, scan),  # noqa: E731
                                  "skeleton_radii": torch.where(near, 0.5, 1.0) * batch["skeleton_radii"]}
     radius_mm = 1000 * batch["skeleton_radii"] * batch["scale"][:, None]
     records = zip(_batch_records(far_thick, batch, 0, True), _batch_records(near_thin, batch, 0, True))
