@@ -92,7 +92,7 @@ def test_a_plate_between_station_and_target_removes_the_target():
 def _closest_approach_to_axis(points_m: np.ndarray, axis_x_m: float) -> np.ndarray:
     """Distance from each beam (station -> point) to the vertical cylinder axis, in the horizontal plane."""
     direction = points_m[:, :2] / np.linalg.norm(points_m[:, :2], axis=1, keepdims=True)
-    return np.abs(np.cross(direction, np.array([axis_x_m, 0.0])))
+    return np.abs(direction[:, 1] * axis_x_m)  # |direction x (axis_x_m, 0)|: a 2D cross, numpy 2 deprecates
 
 
 def test_ghost_points_lie_within_one_footprint_of_the_silhouette():
