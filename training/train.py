@@ -1,6 +1,7 @@
 """Train the joint completion and skeletonization model: CPU, one GPU, or torchrun DDP (gloo on CPU).
 
     python -m training.train --config tiny --data DIR --out RUN [--stage 1|2] [--init CKPT] [--resume] [--epochs N]
+                             [--device auto|cuda|cpu]
     torchrun --nproc_per_node 2 -m training.train --config small --data DIR --out RUN
 
 RUN/last.pt is written every epoch, RUN/best.pt when the validation CD-l1 improves, and
@@ -355,10 +356,13 @@ def epoch_order(dataset_size: int, config: TrainingConfig, epoch: int) -> list[i
 
 
 def train(config: TrainingConfig, data: Path, out: Path, stage: int = 1, init: Path | None = None,
-          resume_run: bool = False, epochs: int | None = None, progress: bool = True) -> Run:
-    """Run (or continue) training; returns the run at its end."""
-    world, rank, local_rank = _distributed_setup()
-    device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
+          resume_run: bool = False, epochs: int | None = None, progress: bool = True,
+          device_type: str = "auto") -> Run:
+    """Run (or continue) training on device_type ("auto": CUDA where there is one, "cuda", "cpu"); returns the run
+    at its end."""
+    use_cuda = uses_cuda(device_type)
+    world, rank, local_rank = _distributed_setup(use_cuda)
+    device = torch.device(f"cuda:{local_rank}" if use_cuda else "cpu")
     out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(config.train.seed)  # the initial weights: the same on every rank and every rerun
     run = build_run(config, stage, device)
@@ -487,16 +491,32 @@ def _distributed_is_on() -> bool:
     return torch.distributed.is_available() and torch.distributed.is_initialized()
 
 
-def _distributed_setup() -> tuple[int, int, int]:
-    """(world size, rank, local rank); initialises the process group under torchrun."""
+DEVICE_TYPES = ("auto", "cuda", "cpu")
+
+
+def uses_cuda(device_type: str) -> bool:
+    """Whether device_type (one of DEVICE_TYPES) trains on CUDA; ValueError for "cuda" where torch sees none."""
+    if device_type not in DEVICE_TYPES:
+        raise ValueError(f"device {device_type!r} must be one of {', '.join(DEVICE_TYPES)}")
+    if device_type == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device 'cuda' asked for, but torch sees no CUDA device (a CPU build of torch, or no driver)")
+    return device_type == "cuda" or (device_type == "auto" and torch.cuda.is_available())
+
+
+def _distributed_setup(use_cuda: bool) -> tuple[int, int, int]:
+    """(world size, rank, local rank); initialises the process group under torchrun (NCCL on CUDA, else gloo)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    if use_cuda and local_rank >= torch.cuda.device_count():
+        # Else set_device fails later with an unhelpful "invalid device ordinal".
+        raise ValueError(f"process {local_rank} of this machine needs CUDA device {local_rank}, and torch sees "
+                         f"{torch.cuda.device_count()}: start at most that many (torchrun --nproc_per_node), "
+                         "or train on the CPU (--device cpu)")
     if world == 1:
         return 1, 0, 0
     if not torch.distributed.is_initialized():
-        backend = "nccl" if torch.cuda.is_available() else "gloo"
-        torch.distributed.init_process_group(backend)
-    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-    if torch.cuda.is_available():
+        torch.distributed.init_process_group("nccl" if use_cuda else "gloo")
+    if use_cuda:
         torch.cuda.set_device(local_rank)
     return world, torch.distributed.get_rank(), local_rank
 
@@ -537,11 +557,15 @@ def main(argv: list[str] | None = None) -> int:
                         "where it has one (e.g. stage 1's best.pt)")
     parser.add_argument("--resume", action="store_true", help="continue RUN/last.pt where it stopped")
     parser.add_argument("--epochs", type=int, help="train until this many epochs in all (default: the config's)")
+    parser.add_argument("--device", choices=DEVICE_TYPES, default="auto",
+                        help="auto (default): CUDA where torch sees it, else the CPU; under torchrun each process "
+                        "takes the CUDA device of its local rank")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     try:
         config = load_config(args.config, args.variant)
-        train(config, args.data, args.out, args.stage, args.init, args.resume, args.epochs, not args.no_progress)
+        train(config, args.data, args.out, args.stage, args.init, args.resume, args.epochs, not args.no_progress,
+              args.device)
     except (ConfigError, CheckpointError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import math
 import os
 import socket
 from dataclasses import replace
@@ -387,7 +388,8 @@ def _ddp_worker(rank: int, world: int, port: int, data: str, out: str) -> None:
                       LOCAL_RANK=str(rank))
     torch.set_num_threads(1)
     try:
-        train(full_loss_clouds(tiny("adapointr", batch_size=2)), Path(data), Path(out), epochs=3, progress=False)
+        train(full_loss_clouds(tiny("adapointr", batch_size=2)), Path(data), Path(out), epochs=3, progress=False,
+              device_type="cpu")  # gloo, on a machine with a GPU too
     finally:
         torch.distributed.destroy_process_group()
 
@@ -396,7 +398,7 @@ def test_two_gloo_processes_follow_one_process_with_the_combined_batch(branch_da
     import torch.multiprocessing as mp
 
     single = train(full_loss_clouds(tiny("adapointr", batch_size=2)), branch_dataset, tmp_path / "one", epochs=3,
-                   progress=False)
+                   progress=False, device_type="cpu")
     assert single.epoch == 3
     mp.spawn(_ddp_worker, args=(2, _free_port(), str(branch_dataset), str(tmp_path / "two")), nprocs=2, join=True)
     one = [float(r["train_total"]) for r in csv.DictReader(open(tmp_path / "one" / "log.csv"))]
@@ -406,6 +408,53 @@ def test_two_gloo_processes_follow_one_process_with_the_combined_batch(branch_da
     # (measured: within 0.2 %).
     for a, b in zip(one, two):
         assert abs(a - b) <= 0.02 * a, f"one process {one}, two processes {two}"
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="refused only where torch sees no CUDA device")
+def test_cuda_asked_for_where_torch_sees_none_is_refused_before_any_work(branch_dataset, tmp_path, capsys):
+    assert main(["--config", "tiny", "--data", str(branch_dataset), "--out", str(tmp_path / "run"),
+                 "--device", "cuda"]) == 1
+    assert "device 'cuda' asked for, but torch sees no CUDA device" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+needs_cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+
+
+@needs_cuda
+def test_on_cuda_a_model_reads_as_on_the_cpu():
+    """The same weights on both devices: no op takes a device-specific path that changes the answer (FPS and the
+    nearest-neighbour search run in numpy and a KD-tree on the CPU, in torch on CUDA)."""
+    from training.model import BranchCompletionModel
+
+    config = tiny().model
+    config = replace(config, skeleton_radius_head=True, skeleton_scan_circle=True)
+    torch.manual_seed(0)
+    model = BranchCompletionModel(config).eval()
+    generator = torch.Generator().manual_seed(1)
+    partial = torch.randn(2, config.input_points, 3, generator=generator) * torch.tensor([0.05, 0.05, 0.6])
+    with torch.no_grad():
+        on_cpu = model(partial, scan=partial)
+        on_cuda = model.cuda()(partial.cuda(), scan=partial.cuda())
+    for name in ("coarse", "dense", "skeleton", "skeleton_radii"):
+        assert torch.allclose(on_cuda[name].cpu(), on_cpu[name], atol=1e-4, rtol=1e-3), name
+
+
+@needs_cuda
+def test_on_cuda_training_runs_under_amp_and_its_checkpoint_reads_on_the_cpu(branch_dataset, tmp_path):
+    run = train(tiny("joint-gsv"), branch_dataset, tmp_path / "run", stage=2, epochs=2, progress=False)
+    assert run.device.type == "cuda" and run.scaler.is_enabled()
+    logged = list(csv.DictReader(open(tmp_path / "run" / "log.csv")))
+    assert len(logged) == 2 and all(math.isfinite(float(row["train_total"])) for row in logged)
+    state = torch.load(tmp_path / "run" / "last.pt", map_location="cpu", weights_only=True)
+    assert all(t.device.type == "cpu" and t.dtype != torch.float16 for t in state["model"].values())
+
+
+@needs_cuda
+def test_more_processes_on_a_machine_than_it_has_gpus_are_refused(branch_dataset, tmp_path, monkeypatch):
+    monkeypatch.setenv("LOCAL_RANK", str(torch.cuda.device_count()))
+    with pytest.raises(ValueError, match=r"needs CUDA device \d+, and torch sees \d+: start at most that many"):
+        train(tiny(), branch_dataset, tmp_path / "run", epochs=1, progress=False)
 
 
 def test_evaluate_reports_metres_for_every_sample_and_view(branch_dataset, tmp_path):
