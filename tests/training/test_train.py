@@ -565,7 +565,7 @@ def test_evaluate_reads_radii_half_again_too_thick_as_half_the_true_radius_in_mm
     dataset = BranchDataset(branch_dataset, "train", 2048, augment=False, seed=0)
     batch = collate([dataset[0], dataset[1]])
     thick = lambda partial, scan=None: {"dense": batch["complete"], "skeleton": batch["skeleton"],  # noqa: E731
-                             "skeleton_radii": 1.5 * batch["skeleton_radii"]}
+                                        "skeleton_radii": 1.5 * batch["skeleton_radii"]}
     thin = lambda partial, scan=None: {**thick(partial, scan),  # noqa: E731
                                        "skeleton_radii": 0.5 * batch["skeleton_radii"]}
     true_radius_mm = 1000 * (batch["skeleton_radii"] * batch["scale"][:, None]).mean(dim=1)
@@ -596,7 +596,7 @@ def test_evaluate_reads_a_skeleton_moved_off_the_axis_as_that_distance_in_mm(bra
 
     def skeleton(centres):
         return lambda partial, scan=None: {"dense": batch["complete"], "skeleton": centres,
-                                "skeleton_radii": batch["skeleton_radii"]}
+                                           "skeleton_radii": batch["skeleton_radii"]}
 
     layouts = {"true": batch["skeleton"], "moved": batch["skeleton"] + five_mm,
                "moved past the reach": torch.where(past_reach, batch["skeleton"] + five_mm, batch["skeleton"]),
@@ -622,7 +622,7 @@ def test_evaluate_reads_a_skeleton_bunched_on_half_the_axis_as_missing_the_rest(
     first_half = batch["skeleton"][:, :50]
     centres = torch.cat([first_half, first_half], dim=1)
     bunched = lambda partial, scan=None: {"dense": batch["complete"], "skeleton": centres,  # noqa: E731
-                               "skeleton_radii": batch["skeleton_radii"]}
+                                          "skeleton_radii": batch["skeleton_radii"]}
     true_m = (batch["skeleton"] * batch["scale"][:, None, None]).double().numpy()
     for i, record in enumerate(_batch_records(bunched, batch, 0, True)):
         gaps_m = np.sqrt(((true_m[i][:, None] - true_m[i][None, :50]) ** 2).sum(-1)).min(1)
@@ -642,9 +642,9 @@ def test_evaluate_reads_the_junction_radii_over_the_first_reach_of_the_true_axis
     near = torch.from_numpy(arc_m <= JUNCTION_REACH_M)
     assert near.any(1).all() and not near.all(1).any()  # the fixture's axes run past the reach
     far_thick = lambda partial, scan=None: {"dense": batch["complete"], "skeleton": batch["skeleton"],  # noqa: E731
-                                 "skeleton_radii": torch.where(near, 1.0, 1.5) * batch["skeleton_radii"]}
+                                            "skeleton_radii": torch.where(near, 1.0, 1.5) * batch["skeleton_radii"]}
     near_thin = lambda partial, scan=None: {**far_thick(partial, scan),  # noqa: E731
-                                 "skeleton_radii": torch.where(near, 0.5, 1.0) * batch["skeleton_radii"]}
+                                            "skeleton_radii": torch.where(near, 0.5, 1.0) * batch["skeleton_radii"]}
     radius_mm = 1000 * batch["skeleton_radii"] * batch["scale"][:, None]
     records = zip(_batch_records(far_thick, batch, 0, True), _batch_records(near_thin, batch, 0, True))
     for i, (a, b) in enumerate(records):
