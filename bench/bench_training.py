@@ -70,12 +70,13 @@ def measure(size: str, batch: int, steps: int, device_type: str) -> dict:
         peak_mib, memory = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, "RSS"
     name = torch.cuda.get_device_name() if on_cuda else f"{torch.get_num_threads()} threads"
     return {"size": size, "batch": batch, "train_samples_per_s": batch / step_s,
-            "forward_samples_per_s": batch / forward_s, "ratio": forward_s / step_s, "peak_mib": peak_mib, "memory": memory, "amp": run.scaler.is_enabled(),
-            "device": f"{run.device} ({name})", "epoch": epoch, "terms": sorted(terms)}
+            "forward_samples_per_s": batch / forward_s, "ratio": forward_s / step_s, "peak_mib": peak_mib,
+            "memory": memory, "amp": run.scaler.is_enabled(), "device": f"{run.device} ({name})", "epoch": epoch,
+            "terms": sorted(terms)}
 
 
 def main() -> None:
-    from training.train import DEVICE_TYPES
+    from training.train import DEVICE_TYPES, uses_cuda
 
     parser = argparse.ArgumentParser()
     parser.add_argument("--sizes", nargs="+", default=["tiny", "small", "paper"])
@@ -88,6 +89,10 @@ def main() -> None:
     if args.child:
         print(json.dumps(measure(args.child, args.batch, args.steps, args.device)))
         return
+    try:
+        uses_cuda(args.device)  # here, not in each child, whose error would hide behind the subprocess's
+    except ValueError as error:
+        parser.error(str(error))
     print("| size | device | batch | train samples/s | forward-only samples/s | train/forward time | peak (MiB) |")
     print("|---|---|---|---|---|---|---|")
     timed_terms = []
