@@ -30,7 +30,7 @@ step machine.txt 60 python -c "import platform, numpy, torch; print('python', pl
 'numpy', numpy.__version__, 'torch', torch.__version__, 'CUDA', torch.cuda.is_available() and \
 torch.cuda.get_device_name())"
 step tests.log 240 python -m pytest -q -p no:cacheprovider -rs tests/training/test_train.py tests/training/test_ops.py
-step bench_training_cuda.md 120 python bench/bench_training.py --sizes tiny small paper --batch 8 --steps 5
+step bench_training_cuda.md 120 python bench/bench_training.py --sizes tiny small paper --batch 8 --steps 5 --device cuda
 step bench_training_cpu.md 60 python bench/bench_training.py --sizes small --batch 8 --steps 2 --device cpu
 step bench_chamfer_cuda.md 60 python bench/bench_chamfer.py --device cuda --sizes 2048 16384 --batches 1 8
 exit $status
