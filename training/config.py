@@ -99,6 +99,12 @@ class LossSettings:
     # Measured at 4 (run 40, session 30): the thick bases' radii no less thin, diameters worse.
     skeleton_radius_junction_weight: float = 0.0
     skeleton_radius_junction_reach_m: float = JUNCTION_REACH_M
+    # With [model] skeleton_scan_circle: skeleton_radius trains the radius head's own estimate at every
+    # skeleton point, not the model's radii, which are the scan circles' wherever one fits. The head then
+    # learns on every view, not only where no circle fits (rare on dense views), and it alone gives a sparse
+    # view's radii: there the bundled model reads limbs of 25 mm and over 11.7 mm thin (docs/training.md,
+    # session 53).
+    skeleton_radius_head_everywhere: bool = False
     variance: float = 10.0
     variance_from_epoch: int = 0  # in stage 2; stage 1 never uses the variance loss
     # The generator's adversarial term is 0 before this epoch (the discriminator trains from the start):
@@ -255,9 +261,12 @@ def config_from_dict(document: dict, source: str, variant: str | None = None) ->
                           "dense_outside_skeleton = true")
     if train.circles_on_scan and not getattr(model, "skeleton_scan_circle", False):
         raise ConfigError(f"{source}: [train] circles_on_scan needs [model] skeleton_scan_circle = true")
+    loss = _section(LossSettings, document.get("loss", {}), "loss", source)
+    if loss.skeleton_radius_head_everywhere and not getattr(model, "skeleton_scan_circle", False):
+        raise ConfigError(f"{source}: [loss] skeleton_radius_head_everywhere needs [model] skeleton_scan_circle = true")
     return TrainingConfig(
         source=source, size=str(document.get("size", Path(source).stem)), variant=chosen, model=model, train=train,
-        loss=_section(LossSettings, document.get("loss", {}), "loss", source),
+        loss=loss,
     )
 
 

@@ -762,8 +762,9 @@ class SkeletonHead(nn.Module):
 
     def forward(self, global_feature, q, xyz, partial, scan=None):
         """(B, G), q (B, Q, D), xyz (B, Q, 3) -> skeleton (B, K, 3), radii (B, K), weights (B, Q, K), base radii (B, K),
-        and with config.skeleton_scan_circle radius_reach (B, K) int64, onto_scan_circle's reach of the circle
-        whose radius it is (0: the head's), else None.
+        with config.skeleton_scan_circle radius_reach (B, K) int64, onto_scan_circle's reach of the circle
+        whose radius it is (0: the head's), else None, and the radius head's own estimates (B, K) (the radii
+        where no circle gives them; the base radii without the head).
 
         partial (B, N, 3), the input scan, is read only with config.skeleton_radius_scan_neighbours,
         config.skeleton_radius_scan_spread or config.skeleton_scan_circle; scan (B, S, 3), normalised as partial,
@@ -786,12 +787,11 @@ class SkeletonHead(nn.Module):
         nearest = ops.square_distances(xyz, skeleton).amin(dim=-1).clamp_min(1e-12).sqrt()  # B Q
         base = (weights.transpose(1, 2) @ nearest.unsqueeze(-1)).squeeze(-1)
         if self.radius_scale is None:
-            return skeleton, base, weights, base, None
+            return skeleton, base, weights, base, None, base
         fixed = base.detach()
-        radii = fixed * self._radius_factor(global_feature, q, skeleton.detach(), weights.detach(), fixed, partial)
-        if circle_reach is not None:
-            radii = torch.where(circle_reach > 0, circle_radius, radii)
-        return skeleton, radii, weights, base, circle_reach
+        head_radii = fixed * self._radius_factor(global_feature, q, skeleton.detach(), weights.detach(), fixed, partial)
+        radii = head_radii if circle_reach is None else torch.where(circle_reach > 0, circle_radius, head_radii)
+        return skeleton, radii, weights, base, circle_reach, head_radii
 
     @staticmethod
     def _pooled_features(global_feature, q, weights):
@@ -838,7 +838,8 @@ class BranchCompletionModel(nn.Module):
         (T = S); without it, the T = max(1, S * N // dense_points) nearest partial points of the
         clean centre (the partial patch covering about the same area).
     In training mode with config.skeleton_radius_head it also returns skeleton_base_radii (B, K): the
-    published radius that the head corrects, for the published losses to train.
+    published radius that the head corrects, for the published losses to train, and skeleton_head_radii
+    (B, K): the head's estimate at every point, the scan circles' included (there skeleton_radii is theirs).
     """
 
     def __init__(self, config: ModelConfig = ModelConfig()):
@@ -946,12 +947,14 @@ class BranchCompletionModel(nn.Module):
         """Skeleton branch: queries -> decoder -> Point2Skeleton head."""
         queries = self.skeleton_query_generator(global_feature, coarse) * scores
         q = self.skeleton_decoder(queries, coarse, memory, memory_xyz)
-        skeleton, radii, weights, base, radius_reach = self.skeleton_head(global_feature, q, coarse, partial, scan)
+        skeleton, radii, weights, base, radius_reach, head_radii = self.skeleton_head(global_feature, q, coarse, partial,
+                                                                                     scan)
         out = {"skeleton": skeleton, "skeleton_radii": radii, "skeleton_weights": weights}
         if radius_reach is not None:
             out["skeleton_radius_reach"] = radius_reach
         if self.training and self.config.skeleton_radius_head:
             out["skeleton_base_radii"] = base
+            out["skeleton_head_radii"] = head_radii
         return out
 
 

@@ -115,9 +115,9 @@ def generator_losses(outputs: dict, batch: dict, run: Run, epoch: int) -> dict[s
                     weights = losses.junction_weights(batch["skeleton"], batch["scale"],
                                                       w.skeleton_radius_junction_reach_m,
                                                       w.skeleton_radius_junction_weight)
+                trained = "skeleton_head_radii" if w.skeleton_radius_head_everywhere else "skeleton_radii"
                 terms["skeleton_radius"] = w.skeleton_radius * losses.skeleton_radius_loss(
-                    outputs["skeleton"], batch["skeleton"], outputs["skeleton_radii"], batch["skeleton_radii"],
-                    weights)
+                    outputs["skeleton"], batch["skeleton"], outputs[trained], batch["skeleton_radii"], weights)
     if run.discriminator is not None and epoch >= w.gan_from_epoch:
         # Not detached: the adversarial gradient must reach the completion network (a published defect).
         fake = random_subset(outputs["dense"], w.gan_points)

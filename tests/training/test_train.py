@@ -140,6 +140,42 @@ def test_with_the_radius_head_the_skeleton_term_trains_the_published_radius_and_
     assert reaches(terms["skeleton_radius"], head.radius_scale) and not reaches(terms["skeleton_radius"], head.net)
 
 
+def test_where_every_centre_has_a_scan_circle_only_the_head_everywhere_setting_trains_the_head(branch_dataset,
+                                                                                               monkeypatch):
+    from training import model as model_module
+    from training.config import ConfigError, config_from_dict
+
+    with pytest.raises(ConfigError, match=r"bad\.toml: \[loss\] skeleton_radius_head_everywhere needs \[model\] "
+                                          r"skeleton_scan_circle"):
+        config_from_dict({"loss": {"skeleton_radius_head_everywhere": True}}, "bad.toml")
+
+    def a_circle_everywhere(centres, scan, *window, **options):
+        """Every centre unmoved, with a circle of radius 0.05 from the first reach."""
+        shape = centres.shape[:2]
+        return torch.zeros_like(centres), torch.full(shape, 0.05), torch.ones(shape, dtype=torch.int64)
+
+    monkeypatch.setattr(model_module, "onto_scan_circle", a_circle_everywhere)
+    torch.manual_seed(4)
+    config = tiny("joint-gsv")
+    config = replace(config, model=replace(config.model, skeleton_radius_head=True, skeleton_scan_circle=True),
+                     loss=replace(config.loss, skeleton_radius=1.0))
+    head_trained = {}
+    for everywhere in (False, True):
+        run, batch, _ = stage_two_outputs(replace(config, loss=replace(config.loss,
+                                                                       skeleton_radius_head_everywhere=everywhere)),
+                                          branch_dataset)
+        head = run.model.skeleton_head
+        with torch.no_grad():  # a head that has begun to learn, so the gradient reaches its first layers
+            head.radius_scale[-1].weight.normal_(0.0, 0.1)
+        outputs = run.model.train()(batch["partial"], batch["complete"])
+        assert (outputs["skeleton_radii"] == 0.05).all()  # the circles' radii, not the head's
+        assert (outputs["skeleton_head_radii"] != 0.05).all()
+        term = generator_losses(outputs, batch, run, epoch=0)["skeleton_radius"]
+        grads = torch.autograd.grad(term, list(head.radius_scale.parameters()), allow_unused=True)
+        head_trained[everywhere] = any(g is not None and g.abs().sum() > 0 for g in grads)
+    assert head_trained == {False: False, True: True}
+
+
 def test_the_radius_head_learns_a_samples_radii_from_a_base_far_too_thick(branch_dataset):
     from training import losses
 
