@@ -102,8 +102,9 @@ class LossSettings:
     # With [model] skeleton_scan_circle: skeleton_radius trains the radius head's own estimate at every
     # skeleton point, not the model's radii, which are the scan circles' wherever one fits. The head then
     # learns on every view, not only where no circle fits (rare on dense views), and it alone gives a sparse
-    # view's radii: there the bundled model reads limbs of 25 mm and over 11.7 mm thin (docs/training.md,
-    # session 53).
+    # view's radii. Measured as a fine-tune of the bundled model with circles on the scan (session 54): at
+    # 8.7 mm apart it reads as the bundled model (the fine-tune without it 1.1 mm thinner), at 2.4 mm apart
+    # 0.25 mm [0.10, 0.34] further off, and no closer as scanned (validation), so it stays off.
     skeleton_radius_head_everywhere: bool = False
     variance: float = 10.0
     variance_from_epoch: int = 0  # in stage 2; stage 1 never uses the variance loss
