@@ -104,7 +104,7 @@ class LossSettings:
     # learns on every view, not only where no circle fits (rare on dense views), and it alone gives a sparse
     # view's radii. Measured as a fine-tune of the bundled model with circles on the scan (session 54): at
     # 8.7 mm apart it reads as the bundled model (the fine-tune without it 1.1 mm thinner), at 2.4 mm apart
-    # 0.25 mm [0.10, 0.34] further off, and no closer as scanned (validation), so it stays off.
+    # 0.25 mm [0.10, 0.34] further off, and validation 0.07 mm [0.06, 0.08] further, so it stays off.
     skeleton_radius_head_everywhere: bool = False
     variance: float = 10.0
     variance_from_epoch: int = 0  # in stage 2; stage 1 never uses the variance loss
