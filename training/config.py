@@ -103,7 +103,7 @@ class LossSettings:
     # skeleton point, not the model's radii, which are the scan circles' wherever one fits. The head then
     # learns on every view, not only where no circle fits (rare on dense views), and it alone gives a sparse
     # view's radii. Measured as a fine-tune of the bundled model with circles on the scan (session 54): at
-    # 8.7 mm apart it reads as the bundled model (the fine-tune without it 1.1 mm thinner), at 2.4 mm apart
+    # 8.7 mm apart it reads as the bundled model (the fine-tune without it 1.1 mm further off), at 2.4 mm apart
     # 0.25 mm [0.10, 0.34] further off, and validation 0.07 mm [0.06, 0.08] further, so it stays off.
     skeleton_radius_head_everywhere: bool = False
     variance: float = 10.0
