@@ -33,7 +33,10 @@ def test_the_bundled_model_is_small_circle_at_its_last_epoch(bundled):
     settings = {"skeleton_scan_circle_wider_reaches": [], "skeleton_scan_circle_axis_radius": 0.1}
     assert checkpoint["model_settings"] == settings and recipe["model"]["skeleton_scan_circle_wider_reaches"]
     assert recipe["model"]["skeleton_scan_circle_axis_radius"] == 0.0
-    assert shipped["model"] == {**recipe["model"], **settings} and shipped["loss"] == recipe["loss"]
+    assert shipped["model"] == {**recipe["model"], **settings}
+    # A loss setting added since (session 54's radius head trained everywhere) is off in the recipe, as it trained.
+    assert {**recipe["loss"], **shipped["loss"]} == recipe["loss"]
+    assert recipe["loss"]["skeleton_radius_head_everywhere"] is False
     # Its own seed; and it trained an epoch at a time (--epochs) from a config whose last epoch was 20.
     same = {name for name in recipe["train"] if name not in ("seed", "epochs")}
     # Settings added since (session 52's thinning and circles on the scan) are off in the recipe, as it trained.
