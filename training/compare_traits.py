@@ -10,10 +10,10 @@ report, whose budget file says how branches are measured). Each model also gets 
 reading, as the product reads a completed scan by default (real2sim.traits.scan_first: the scan's
 traits, the skeleton's diameter, the two crotch angles' weighted mean), derived from the two readings
 without measuring again. Errors are paired: a view counts for a trait only where the truth, the scan
-and every model measure it. Intervals resample whole trees,
-since one tree's branches are not independent. Each reading's traits are kept under OUT/readings,
-keyed by the model file's hash and the branches read, so a rerun, or a rerun with one more model,
-measures only what is new.
+and every model measure it; where a sparse scan misses views, each model is also paired with the first
+on every view the two measure. Intervals resample whole trees, since one tree's branches are not
+independent. Each reading's traits are kept under OUT/readings, keyed by the model file's hash and the
+branches read, so a rerun, or a rerun with one more model, measures only what is new.
 """
 
 from __future__ import annotations
@@ -185,10 +185,12 @@ def compare(readings: list[Readings], branches: list[TestBranch],
             settings: ComparisonSettings = ComparisonSettings()) -> dict:
     """Paired errors of every reading (the scan first) and intervals of each model against the scan and the first model.
 
-    Returns {"paired": {trait: cases}, "rows": [...], "differences": [...]}: per row the ErrorSummary fields
-    (MAE, MAPE, RMSE, bias) of both traits, the diameter's by class of the true diameter, each trait's
-    Agreement with the truth (slope, intercept, r), and the mean CD-l1 x 1000 over all views; per difference
-    the tree-bootstrap PairedDifference of absolute errors (negative: the first-named reads better).
+    Returns {"paired": {trait: cases}, "rows": [...], "differences": [...], "every_view_differences": [...]}:
+    per row the ErrorSummary fields (MAE, MAPE, RMSE, bias) of both traits, the diameter's by class of the true
+    diameter, each trait's Agreement with the truth (slope, intercept, r), and the mean CD-l1 x 1000 over all
+    views; per difference the tree-bootstrap PairedDifference of absolute errors (negative: the first-named
+    reads better); every_view_differences, each model against the first on every view the two measure, only
+    where that is more views than every reading measures.
     """
     truth = {t: np.array([np.nan if getattr(b.truth, t) is None else getattr(b.truth, t) for b in branches])
              for t in COMPARED_TRAITS}
@@ -218,14 +220,28 @@ def compare(readings: list[Readings], branches: list[TestBranch],
     for a, b in pairs:
         entry = {"a": a.name, "b": b.name}
         for t in COMPARED_TRAITS:
-            mask = masks[t]
-            entry[t] = (asdict(tree_bootstrap_difference(
-                np.abs(_errors(a, truth[t], t, mask)), np.abs(_errors(b, truth[t], t, mask)),
-                np.broadcast_to(trees[:, None], mask.shape)[mask], settings.resamples, settings.seed))
-                if mask.any() and not (t in without_scan and b is readings[0]) else None)
+            entry[t] = (_difference(a, b, truth[t], t, masks[t], trees, settings)
+                        if not (t in without_scan and b is readings[0]) else None)
         differences.append(entry)
+    # A sparse scan misses views that the models still read: there the models also pair among themselves.
+    every_view_differences = []
+    for a, b in ((r, readings[1]) for r in readings[2:]):
+        both = {t: paired_mask([a, b], truth[t], t) for t in COMPARED_TRAITS}
+        if any(both[t].sum() > masks[t].sum() for t in COMPARED_TRAITS):
+            every_view_differences.append({"a": a.name, "b": b.name, **{
+                t: _difference(a, b, truth[t], t, both[t], trees, settings) for t in COMPARED_TRAITS}})
     return {"paired": {t: int(m.sum()) for t, m in masks.items()}, "without_scan": without_scan, "rows": rows,
-            "differences": differences}
+            "differences": differences, "every_view_differences": every_view_differences}
+
+
+def _difference(a: Readings, b: Readings, truth: np.ndarray, trait: str, mask: np.ndarray, trees: np.ndarray,
+                settings: ComparisonSettings) -> dict | None:
+    """Tree-bootstrap PairedDifference of a's and b's absolute errors on the (B, V) mask, as a dict; None if empty."""
+    if not mask.any():
+        return None
+    return asdict(tree_bootstrap_difference(
+        np.abs(_errors(a, truth, trait, mask)), np.abs(_errors(b, truth, trait, mask)),
+        np.broadcast_to(trees[:, None], mask.shape)[mask], settings.resamples, settings.seed))
 
 
 def _cell(summary: dict, scale: float | None = None) -> str:
@@ -272,6 +288,12 @@ def comparison_markdown(result: dict, title: str) -> str:
               "| a - b | diameter (mm) | crotch angle (deg) |", "|---|---|---|"]
     for d in result["differences"]:
         lines.append(f"| {d['a']} - {d['b']} | {_interval(d['diameter_mm'])} | {_interval(d['crotch_angle_deg'])} |")
+    if result.get("every_view_differences"):
+        lines += ["", "The same among the models on every view both measure, the scan's or not (views):", "",
+                  "| a - b | diameter (mm) | crotch angle (deg) |", "|---|---|---|"]
+        for d in result["every_view_differences"]:
+            cells = [f"{_interval(d[t])} ({d[t]['cases']})" if d[t] else "-" for t in COMPARED_TRAITS]
+            lines.append(f"| {d['a']} - {d['b']} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

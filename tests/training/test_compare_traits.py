@@ -227,3 +227,31 @@ def test_where_the_scan_measures_no_view_the_models_are_paired_among_themselves(
     markdown = comparison_markdown(result, "t")
     assert "The scan measures no diameter of these views: the models are paired among themselves." in markdown
     assert "| a | 2.00, +0.00 |" in markdown and "nan" not in markdown
+
+
+def test_where_the_scan_misses_views_the_models_also_pair_on_every_view_both_measure():
+    branches = [_branch("t1", 0, 10.0, 50.0), _branch("t2", 0, 30.0, 60.0)]
+    nan = np.nan
+    scan = Readings("scan", np.array([[13.0, nan], [nan, nan]]), np.full((2, 2), 50.0), np.ones((2, 2)))
+    a = Readings("a", np.array([[11.0, 12.0], [27.0, nan]]), np.full((2, 2), 52.0), np.zeros((2, 2)))
+    b = Readings("b", np.array([[10.0, 9.0], [29.0, 28.0]]), np.full((2, 2), 53.0), np.zeros((2, 2)))
+    result = compare([scan, a, b], branches)
+    assert result["paired"]["diameter_mm"] == 1
+    b_against_a = result["differences"][2]
+    assert (b_against_a["b"], b_against_a["diameter_mm"]["cases"]) == ("a", 1)
+    (every_view,) = result["every_view_differences"]  # the angle: the scan measures every view, no wider pairing
+    assert (every_view["a"], every_view["b"]) == ("b", "a")
+    # b's errors (0, 1, 1) against a's (1, 2, 3) on the three views both measure, of two trees
+    assert every_view["diameter_mm"]["mean"] == pytest.approx(2 / 3 - 2)
+    assert (every_view["diameter_mm"]["cases"], every_view["diameter_mm"]["trees"]) == (3, 2)
+    assert every_view["crotch_angle_deg"]["cases"] == 4
+    assert "| b - a | -1.33 [" in comparison_markdown(result, "t") and "] (3) |" in comparison_markdown(result, "t")
+
+
+def test_where_the_scan_measures_every_view_the_models_do_there_is_no_wider_pairing():
+    branches = [_branch(f"t{i}", 0, 10.0, 50.0) for i in range(3)]
+    readings = [Readings(name, np.full((3, 1), 10.0 + k), np.full((3, 1), 50.0 - k), np.zeros((3, 1)))
+                for k, name in enumerate(("scan", "a", "b"))]
+    result = compare(readings, branches)
+    assert result["every_view_differences"] == []
+    assert "every view both measure" not in comparison_markdown(result, "t")
